@@ -1,0 +1,1 @@
+"""FastAPI front end: uploads, job status, downloads."""

@@ -1,0 +1,1 @@
+"""Celery worker: runs the reconstruction pipeline for queued jobs."""
