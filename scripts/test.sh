@@ -21,6 +21,6 @@ if ! redis_up; then
     redis_up || { echo "test.sh: could not start Redis on 127.0.0.1:6379" >&2; exit 1; }
 fi
 
-.venv/bin/ruff check pipeline worker service tests benchmarks
+.venv/bin/ruff check .
 # pytest exits 5 when it collects nothing: that is a failure here too.
 exec .venv/bin/python -m pytest "$@"
