@@ -1,0 +1,257 @@
+"""Tile layout of a large scan: voxel size -> tile cores, overlaps and grid boxes.
+
+One tile is one reconstruction grid of ``resolution`` sites per axis at the
+target voxel size. The grids of all tiles lie on one global lattice (origin
+``origin``, step ``voxel``), so two tiles sample the same sites where they
+overlap and their meshes agree there; the merge then only has to weld.
+
+Layout along each axis (``c`` core voxels, ``o`` overlap voxels)::
+
+    grid of tile i:   [origin + (i c - o) h,  origin + ((i + 1) c + o) h]
+    core of tile i:   [origin + i c h,        origin + (i + 1) c h)
+    resolution - 1 = c + 2 o
+
+A point belongs to every tile whose grid box holds it (half-open, like the
+cores), so each site near a core face sees all of its patch neighbours.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+# The pipeline normalises a grid box to [-0.52, 0.52]^3 (METHOD-NOTES, LoSF
+# inference): the grid spans 1.04 normalised units.
+GRID_EXTENT_NORMALISED = 1.04
+# Largest adaptive patch radius as a multiple of r0 (the r(sigma) schedule).
+MAX_RADIUS_FACTOR = 1.35
+DEFAULT_R0 = 0.018
+
+
+@dataclass(frozen=True)
+class Tile:
+    """One tile: integer index, its core box and its grid box (input coordinates
+    relative to the plan's ``offset``)."""
+
+    index: tuple[int, int, int]
+    core: np.ndarray = field(repr=False)  # (2, 3) float64
+    grid: np.ndarray = field(repr=False)  # (2, 3) float64
+
+    @property
+    def name(self) -> str:
+        """File-name-safe id, e.g. ``t003_001_000``."""
+        i, j, k = self.index
+        return f"t{i:03d}_{j:03d}_{k:03d}"
+
+
+@dataclass(frozen=True)
+class TilingPlan:
+    """The tile layout of one scan.
+
+    Coordinates are relative to ``offset`` (float64, input = relative + offset),
+    so tile boxes stay small numbers whatever the scan's georeference.
+
+    Attributes
+    ----------
+    voxel : float
+        Site spacing in input units (metres for LiDAR).
+    resolution : int
+        Sites per axis of one tile's grid.
+    overlap_voxels : int
+        Overlap on each side of a core, in voxels.
+    offset : (3,) float64
+        Origin of the global lattice in input coordinates.
+    shape : (3,) int
+        Number of tiles along x, y, z.
+    """
+
+    voxel: float
+    resolution: int
+    overlap_voxels: int
+    offset: np.ndarray
+    shape: tuple[int, int, int]
+
+    @property
+    def core_voxels(self) -> int:
+        """Core edge length in voxels (``resolution - 1 - 2 overlap``)."""
+        return self.resolution - 1 - 2 * self.overlap_voxels
+
+    @property
+    def core_size(self) -> float:
+        """Core edge length in input units."""
+        return self.core_voxels * self.voxel
+
+    @property
+    def overlap(self) -> float:
+        """Overlap in input units."""
+        return self.overlap_voxels * self.voxel
+
+    @property
+    def n_tiles(self) -> int:
+        return int(np.prod(self.shape))
+
+    def tile(self, index: tuple[int, int, int]) -> Tile:
+        """The tile at integer ``index`` (i, j, k)."""
+        idx = np.asarray(index, dtype=np.int64)
+        if idx.shape != (3,) or np.any(idx < 0) or np.any(idx >= np.asarray(self.shape)):
+            raise ValueError(f"tile index {index} outside the plan's shape {self.shape}")
+        c = self.core_size
+        lo = idx * c
+        core = np.stack([lo, lo + c]).astype(np.float64)
+        grid = core + np.array([[-1.0], [1.0]]) * self.overlap
+        return Tile(index=tuple(int(v) for v in idx), core=core, grid=grid)
+
+    def tiles(self) -> Iterator[Tile]:
+        """All tiles in C order (x slowest)."""
+        for flat in range(self.n_tiles):
+            yield self.tile(self.unravel(flat))
+
+    def unravel(self, flat: int) -> tuple[int, int, int]:
+        i, j, k = np.unravel_index(int(flat), self.shape)
+        return int(i), int(j), int(k)
+
+    def flat_index(self, index: tuple[int, int, int]) -> int:
+        return int(np.ravel_multi_index(index, self.shape))
+
+    def assign(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every (point, tile) membership: a point goes to each tile whose grid
+        box holds it (half-open ``[lo, hi)``).
+
+        Parameters
+        ----------
+        points : (n, 3) float
+            Coordinates relative to ``offset``.
+
+        Returns
+        -------
+        point_ids : (m,) int64
+            Row of ``points`` for each membership (n <= m <= 8 n).
+        tile_ids : (m,) int64
+            Flat tile index (C order over ``shape``) of each membership.
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must be (n, 3), got {pts.shape}")
+        return _assign(pts, self.core_size, self.overlap, np.asarray(self.shape, np.int64))
+
+    def to_json(self) -> dict:
+        """JSON-ready description (the offset as a list of float64 values)."""
+        d = asdict(self)
+        d["offset"] = [float(v) for v in self.offset]
+        d["shape"] = [int(v) for v in self.shape]
+        d["core_voxels"] = self.core_voxels
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> TilingPlan:
+        return cls(
+            voxel=float(d["voxel"]),
+            resolution=int(d["resolution"]),
+            overlap_voxels=int(d["overlap_voxels"]),
+            offset=np.asarray(d["offset"], dtype=np.float64),
+            shape=tuple(int(v) for v in d["shape"]),
+        )
+
+
+def _assign(
+    pts: np.ndarray, core: float, overlap: float, shape: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    # Along one axis, u lies in the grid of tile i iff i c - o <= u < (i+1) c + o,
+    # i.e. floor((u - o) / c) <= i <= floor((u + o) / c) (up to the half-open
+    # upper end); with 2 o < c that is one or two tiles per axis, so the
+    # memberships are the valid corners of a 2x2x2 block of candidates.
+    lo = np.floor((pts - overlap) / core).astype(np.int64)
+    lo = np.maximum(lo, 0)
+    point_ids = []
+    tile_ids = []
+    n = len(pts)
+    rows = np.arange(n, dtype=np.int64)
+    for corner in np.ndindex(2, 2, 2):
+        cand = lo + np.asarray(corner, dtype=np.int64)
+        glo = cand * core - overlap
+        ghi = (cand + 1) * core + overlap
+        ok = np.all((pts >= glo) & (pts < ghi) & (cand < shape), axis=1)
+        if not ok.any():
+            continue
+        c = cand[ok]
+        point_ids.append(rows[ok])
+        tile_ids.append((c[:, 0] * shape[1] + c[:, 1]) * shape[2] + c[:, 2])
+    if not point_ids:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    return np.concatenate(point_ids), np.concatenate(tile_ids)
+
+
+def overlap_voxels_for(
+    resolution: int,
+    *,
+    r0: float = DEFAULT_R0,
+    radius_factor: float = MAX_RADIUS_FACTOR,
+    margin_voxels: int = 4,
+) -> int:
+    """Overlap (voxels per side) so that every site of a core sees all of its
+    patch neighbours: twice the largest patch radius, converted from the
+    pipeline's normalised units (grid = 1.04) to voxels, plus a margin for the
+    extraction's own boundary effects (the cover and cut near the grid edge).
+    """
+    if resolution < 8:
+        raise ValueError(f"resolution must be >= 8, got {resolution}")
+    voxels_per_unit = (resolution - 1) / GRID_EXTENT_NORMALISED
+    return int(math.ceil(2.0 * radius_factor * r0 * voxels_per_unit)) + int(margin_voxels)
+
+
+def plan_tiles(
+    bounds: np.ndarray,
+    *,
+    voxel: float,
+    resolution: int = 256,
+    overlap_voxels: int | None = None,
+    r0: float = DEFAULT_R0,
+) -> TilingPlan:
+    """Lay tiles over a scan's bounding box.
+
+    Parameters
+    ----------
+    bounds : (2, 3) float
+        Scan bounding box in input coordinates.
+    voxel : float
+        Target site spacing in input units (e.g. 0.01 for 1 cm).
+    resolution : int
+        Grid sites per axis per tile (the pipeline's ``resolution``).
+    overlap_voxels : int, optional
+        Overlap per side; default from :func:`overlap_voxels_for`.
+    r0 : float
+        The pipeline's base patch radius in its normalised units.
+
+    Returns
+    -------
+    TilingPlan
+        The lattice origin (``offset``) is the box minimum snapped down to a
+        multiple of ``voxel``, so plans of scans in the same frame share sites.
+    """
+    b = np.asarray(bounds, dtype=np.float64)
+    if b.shape != (2, 3) or not np.all(np.isfinite(b)) or np.any(b[1] < b[0]):
+        raise ValueError(f"bounds must be a finite (2, 3) [min, max] box, got {b!r}")
+    if not (voxel > 0 and math.isfinite(voxel)):
+        raise ValueError(f"voxel must be a positive number, got {voxel!r}")
+    ov = overlap_voxels_for(resolution, r0=r0) if overlap_voxels is None else int(overlap_voxels)
+    core_vox = resolution - 1 - 2 * ov
+    if ov < 0 or core_vox <= 2 * ov:
+        raise ValueError(
+            f"overlap of {ov} voxels leaves a core of {core_vox} voxels at resolution "
+            f"{resolution}; the core must exceed twice the overlap (raise resolution)"
+        )
+    offset = np.floor(b[0] / voxel) * voxel
+    core = core_vox * voxel
+    extent = b[1] - offset
+    # strictly more than the extent so the box maximum falls inside a half-open core
+    shape = tuple(int(max(1, math.floor(e / core) + 1)) for e in extent)
+    return TilingPlan(
+        voxel=float(voxel),
+        resolution=int(resolution),
+        overlap_voxels=ov,
+        offset=offset,
+        shape=shape,
+    )
