@@ -1,0 +1,211 @@
+"""From the shrunk double cover to one layer: shell pairing and min-cut of sausages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import maxflow
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
+
+from pipeline.extract.topology import face_adjacency, face_components
+
+
+@dataclass(frozen=True)
+class CutSettings:
+    """Knobs of the layer separation (grid-index units).
+
+    ``steepness`` sets the capacity exp(steepness (cos theta - 1)) * edge length
+    of an arc between faces whose normals make the angle theta: a flat arc
+    costs its length, the 180-degree fold along an open boundary exp(-2
+    steepness) of it, so the cut runs along the fold. Seed regions are grown by
+    breadth-first search over arcs smoother than ``smooth_cos`` to
+    ``seed_fraction`` of a component's faces; their opposite faces (nearest
+    centroid within ``partner_distance`` with normals at more than 120 degrees)
+    seed the other side. A cut whose sides differ by more than ``max_imbalance``
+    of the faces is retried (``retries`` times, seed region x1.5 each time).
+    """
+
+    steepness: float = 4.0
+    smooth_cos: float = 0.9
+    seed_fraction: float = 0.05
+    partner_distance: float = 1.0
+    max_imbalance: float = 0.15
+    retries: int = 4
+    seed: int = 0
+
+
+@dataclass
+class CutReport:
+    """What the layer separation did, for ``ExtractResult.info``."""
+
+    components: int = 0
+    sausages: int = 0
+    shell_pairs: int = 0
+    unpaired: int = 0
+    imbalance: list[float] = field(default_factory=list)
+    retries: int = 0
+
+
+def one_layer(
+    vertices: np.ndarray, faces: np.ndarray, *, settings: CutSettings | None = None
+) -> tuple[np.ndarray, CutReport]:
+    """Choose the faces of one layer of a shrunk double cover.
+
+    Each connected component of the cover is either one shell of a closed
+    surface (its twin, the other shell, is another component lying on it with
+    opposite normals: keep the larger of the two) or the "sausage" around an
+    open surface (its own faces are each other's twins: min-cut it along the
+    fold). Twins are found as the nearest face centroid with an opposed normal.
+
+    Parameters
+    ----------
+    vertices : (v, 3) float
+        Shrunk cover, grid-index coordinates.
+    faces : (f, 3) int
+
+    Returns
+    -------
+    keep : (f,) bool
+        Faces of the kept layer.
+    report : CutReport
+    """
+    s = settings or CutSettings()
+    rep = CutReport()
+    nf = len(faces)
+    keep = np.zeros(nf, dtype=bool)
+    if nf == 0:
+        return keep, rep
+    tri = vertices[faces]
+    cen = tri.mean(1)
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    comp = face_components(faces)
+    n_comp = int(comp.max()) + 1
+    rep.components = n_comp
+    partner = _partners(cen, nrm, s.partner_distance)
+    pcomp = np.where(partner >= 0, comp[np.maximum(partner, 0)], -1)
+    # majority partner component of each component
+    valid = pcomp >= 0
+    counts = sparse.coo_matrix(
+        (np.ones(valid.sum()), (comp[valid], pcomp[valid])), shape=(n_comp, n_comp)
+    ).tocsr()
+    size = np.bincount(comp, minlength=n_comp)
+    pairs_all, edge_ids = face_adjacency(faces)
+    kept_comp = np.zeros(n_comp, dtype=bool)
+    rng = np.random.default_rng(s.seed)
+    for c in np.argsort(-size, kind="stable"):
+        row = counts.getrow(c)
+        if row.nnz == 0 or row.sum() < 0.2 * size[c]:
+            rep.unpaired += 1  # no twin found: keep as it is
+            kept_comp[c] = True
+            keep[comp == c] = True
+            continue
+        major = int(row.indices[np.argmax(row.data)])
+        if major != c:
+            if kept_comp[major]:
+                rep.shell_pairs += 1
+                continue  # the twin shell is kept
+            kept_comp[c] = True
+            keep[comp == c] = True
+            continue
+        rep.sausages += 1
+        kept_comp[c] = True
+        fidx = np.nonzero(comp == c)[0]
+        sel = comp[pairs_all[:, 0]] == c
+        side, imb, tries = _cut_component(
+            fidx, pairs_all[sel], edge_ids[sel], vertices, faces, nrm, partner, s, rng
+        )
+        rep.imbalance.append(imb)
+        rep.retries += tries
+        keep[fidx[side]] = True
+    return keep, rep
+
+
+def _partners(cen: np.ndarray, nrm: np.ndarray, radius: float) -> np.ndarray:
+    """Index of the nearest face with an opposed normal (cos < -0.5) within ``radius``, or -1."""
+    k = min(8, len(cen))
+    dist, idx = cKDTree(cen).query(cen, k=k, distance_upper_bound=radius)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    ok = np.isfinite(dist)
+    safe = np.where(ok, idx, 0)
+    opposed = ok & ((nrm[safe] * nrm[:, None, :]).sum(-1) < -0.5)
+    first = np.argmax(opposed, axis=1)
+    found = opposed[np.arange(len(cen)), first]
+    return np.where(found, safe[np.arange(len(cen)), first], -1)
+
+
+def _cut_component(
+    fidx: np.ndarray,
+    pairs: np.ndarray,
+    edge_ids: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    nrm: np.ndarray,
+    partner: np.ndarray,
+    s: CutSettings,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, float, int]:
+    """Min-cut one sausage into its two layers; returns the source side (local mask)."""
+    n = len(fidx)
+    local = np.full(len(faces), -1, dtype=np.int64)
+    local[fidx] = np.arange(n)
+    a, b = local[pairs[:, 0]], local[pairs[:, 1]]
+    cos = (nrm[pairs[:, 0]] * nrm[pairs[:, 1]]).sum(1)
+    # shared edge length
+    shared = _shared_edge_length(vertices, faces, pairs)
+    cap = shared * np.exp(s.steepness * (np.clip(cos, -1, 1) - 1.0)) + 1e-9
+    smooth = cos > s.smooth_cos
+    graph = sparse.coo_matrix(
+        (np.ones(smooth.sum(), dtype=np.int8), (a[smooth], b[smooth])), shape=(n, n)
+    ).tocsr()
+    lp = np.where(partner[fidx] >= 0, local[np.maximum(partner[fidx], 0)], -1)
+    candidates = np.nonzero(lp >= 0)[0]
+    inf = float(cap.sum()) * 10.0 + 1.0
+    best: tuple[float, np.ndarray] | None = None
+    fraction = s.seed_fraction
+    tries = 0
+    for tries in range(s.retries + 1):
+        seed = int(rng.choice(candidates)) if len(candidates) else 0
+        order = csgraph.breadth_first_order(graph, seed, directed=False, return_predecessors=False)
+        region = order[: max(1, int(fraction * n))]
+        in_region = np.zeros(n, dtype=bool)
+        in_region[region] = True
+        sink = lp[region]
+        sink = np.unique(sink[sink >= 0])
+        sink = sink[~in_region[sink]]
+        if len(sink) == 0:
+            fraction *= 1.5
+            continue
+        in_region[lp[in_region & (lp >= 0)]] = False  # never pin both twins to one side
+        in_region[sink] = False
+        g = maxflow.Graph[float](n, len(a))
+        nodes = g.add_nodes(n)
+        g.add_edges(nodes[a], nodes[b], cap, cap)
+        src = np.nonzero(in_region)[0]
+        g.add_grid_tedges(nodes[src], np.full(len(src), inf), np.zeros(len(src)))
+        g.add_grid_tedges(nodes[sink], np.zeros(len(sink)), np.full(len(sink), inf))
+        g.maxflow()
+        side = ~g.get_grid_segments(nodes)
+        imb = abs(2 * int(side.sum()) - n) / n
+        if best is None or imb < best[0]:
+            best = (imb, side)
+        if imb <= s.max_imbalance:
+            break
+        fraction *= 1.5
+    if best is None:
+        return np.ones(n, dtype=bool), 1.0, tries
+    return best[1], best[0], tries
+
+
+def _shared_edge_length(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Length of the edge shared by each face pair, (p,) float."""
+    fa, fb = faces[pairs[:, 0]], faces[pairs[:, 1]]
+    common = (fa[:, :, None] == fb[:, None, :]).any(2)  # (p, 3): corners of fa in fb
+    # the two shared corners of fa, in order
+    order = np.argsort(~common, axis=1, kind="stable")[:, :2]
+    va = np.take_along_axis(fa, order, axis=1)
+    return np.linalg.norm(vertices[va[:, 0]] - vertices[va[:, 1]], axis=1)

@@ -1,0 +1,229 @@
+"""DCUDF mesh extraction: double cover, shrink onto the zero set, cut to one layer.
+
+References
+----------
+.. [1] F. Hou, X. Chen, W. Wang, H. Qin, Y. He, "Robust Zero Level-Set
+   Extraction from Unsigned Distance Fields Based on Double Covering", ACM
+   Trans. Graph. 42(6), 2023. https://doi.org/10.1145/3618314
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.extract.cover import double_cover
+from pipeline.extract.cut import CutSettings, one_layer
+from pipeline.extract.field import CallableField, cap_far_values, resolve_device
+from pipeline.extract.interpolate import GridField
+from pipeline.extract.optimise import ShrinkSchedule, shrink_cover
+from pipeline.extract.topology import (
+    compact,
+    drop_non_manifold_edges,
+    face_components,
+    split_non_manifold_vertices,
+)
+
+DEFAULT_ISO = 1.2  # grid spacings; below about 0.9 the cover breaks into tunnels
+
+
+@dataclass
+class ExtractResult:
+    """A mesh extracted from a UDF grid.
+
+    Attributes
+    ----------
+    vertices : (v, 3) float64
+        World units of the ``bounds`` given.
+    faces : (f, 3) int64
+    timings : dict
+        Seconds per step: cover, optimise, cut, cleanup.
+    info : dict
+        Counts and settings (JSON-ready).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+def extract_mesh(
+    udf: np.ndarray,
+    bounds: np.ndarray,
+    *,
+    iso: float | None = None,
+    cut: bool = True,
+    device: str = "auto",
+    field: Callable | None = None,
+    progress: Callable[[float], None] | None = None,
+    schedule: ShrinkSchedule | None = None,
+    cut_settings: CutSettings | None = None,
+    min_component: float = 0.01,
+) -> ExtractResult:
+    """Extract the zero level set of an unsigned distance field sampled on a grid.
+
+    Parameters
+    ----------
+    udf : (n, n, n) float
+        UDF values; site (i, j, k) lies at ``bounds[0] + (i, j, k) * (bounds[1]
+        - bounds[0]) / (n - 1)``, axis order x, y, z. Values far above the
+        surface (a "not evaluated" marker such as 10) are capped, and sites
+        wrongly marked far next to evaluated ones are given a distance bound
+        from their neighbours, so the interpolation near the surface stays clean.
+    bounds : (2, 3) float
+        Min and max corner; the box must be a cube (equal spacing on all axes).
+    iso : float, optional
+        Level of the double cover in grid spacings (default 1.2); raise it for
+        noisy learned fields whose cover breaks into pieces.
+    cut : bool
+        Cut the double cover to one layer (default). ``False`` returns the shrunk
+        double cover (two coincident layers), as DCUDF does without its cut.
+    device : str
+        "auto" (CUDA when present), "cpu", "cuda" or "cuda:N".
+    field : callable, optional
+        The UDF itself (e.g. the network) used instead of the grid while
+        shrinking: takes an (m, 3) float32 torch tensor of world points on
+        ``device`` and returns (m,) distances, differentiable by autograd. The
+        grid still gives the cover.
+    progress : callable, optional
+        Called with the fraction done (0..1); may raise to abort the run.
+    schedule : ShrinkSchedule, optional
+        Iterations and weights of the shrinking stage.
+    cut_settings : CutSettings, optional
+        Knobs of the layer separation.
+    min_component : float
+        Components with fewer faces than this fraction of the largest one are
+        removed.
+
+    Returns
+    -------
+    ExtractResult
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, non-finite or negative values, bad bounds, a non-cubic box.
+    RuntimeError
+        Nothing lies below the iso-value (no surface in the grid).
+    """
+    vol, lo, h = _check_grid(udf, bounds)
+    iso = DEFAULT_ISO if iso is None else float(iso)
+    if not np.isfinite(iso) or not 0.3 <= iso <= 8.0:
+        raise ValueError(f"iso must be between 0.3 and 8 grid spacings, got {iso}")
+    if not 0.0 <= min_component < 1.0:
+        raise ValueError(f"min_component must be in [0, 1), got {min_component}")
+    dev = resolve_device(device)
+    schedule = schedule or ShrinkSchedule()
+    timings: dict[str, float] = {}
+    report = _Progress(progress)
+
+    t0 = time.perf_counter()
+    vol = cap_far_values(vol / h, cap=iso + 3.0)
+    verts, faces = double_cover(vol, iso)
+    timings["cover"] = time.perf_counter() - t0
+    report(0.05)
+
+    t0 = time.perf_counter()
+    if field is None:
+        lo_i = np.maximum(np.floor(verts.min(0)).astype(int) - 3, 0)
+        hi_i = np.minimum(np.ceil(verts.max(0)).astype(int) + 4, np.array(vol.shape))
+        block = vol[lo_i[0] : hi_i[0], lo_i[1] : hi_i[1], lo_i[2] : hi_i[2]]
+        fld = GridField(block, lo_i, device=dev)
+    else:
+        fld = CallableField(field, lo=lo, h=h, device=dev)
+    x = shrink_cover(
+        verts, faces, fld, schedule=schedule, device=dev, progress=lambda f: report(0.05 + 0.8 * f)
+    )
+    timings["optimise"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    info: dict = {
+        "iso": iso,
+        "grid": int(vol.shape[0]),
+        "h": h,
+        "device": str(dev),
+        "cover_vertices": len(verts),
+        "cover_faces": len(faces),
+        "cut": bool(cut),
+    }
+    if cut:
+        keep, rep = one_layer(x, faces, settings=cut_settings)
+        faces = faces[keep]
+        info.update(
+            components=rep.components,
+            sausages=rep.sausages,
+            shell_pairs=rep.shell_pairs,
+            unpaired=rep.unpaired,
+            cut_imbalance=[round(v, 4) for v in rep.imbalance],
+            cut_retries=rep.retries,
+        )
+    timings["cut"] = time.perf_counter() - t0
+    report(0.95)
+
+    t0 = time.perf_counter()
+    x, faces = _cleanup(x, faces, min_component=min_component)
+    timings["cleanup"] = time.perf_counter() - t0
+    info.update(vertices=len(x), faces=len(faces))
+    report(1.0)
+    return ExtractResult(vertices=lo + x * h, faces=faces, timings=timings, info=info)
+
+
+class _Progress:
+    def __init__(self, fn: Callable[[float], None] | None):
+        self.fn = fn
+
+    def __call__(self, f: float) -> None:
+        if self.fn is not None:
+            self.fn(float(min(max(f, 0.0), 1.0)))
+
+
+def _check_grid(udf: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validate the grid and bounds; return the volume (float32), min corner and spacing."""
+    vol = np.asanyarray(udf)
+    if vol.ndim != 3 or len(set(vol.shape)) != 1:
+        raise ValueError(f"udf must be an (n, n, n) grid, got shape {vol.shape}")
+    if vol.shape[0] < 4:
+        raise ValueError(f"udf grid must have at least 4 sites per axis, got {vol.shape[0]}")
+    if not np.issubdtype(vol.dtype, np.number) or np.iscomplexobj(vol):
+        raise ValueError(f"udf must hold real numbers, got dtype {vol.dtype}")
+    vol = vol.astype(np.float32, copy=False)
+    if not np.isfinite(vol).all():
+        raise ValueError("udf holds NaN or infinite values (mark far sites with a large value)")
+    if vol.min() < 0:
+        raise ValueError(f"udf must be unsigned (>= 0), its minimum is {vol.min():.4g}")
+    b = np.asanyarray(bounds, dtype=np.float64)
+    if b.shape != (2, 3) or not np.isfinite(b).all():
+        raise ValueError(f"bounds must be a finite (2, 3) array [min, max], got shape {b.shape}")
+    ext = b[1] - b[0]
+    if (ext <= 0).any():
+        raise ValueError(f"bounds max must exceed min on every axis, got extents {ext}")
+    if np.ptp(ext) > 1e-6 * ext.max():
+        raise ValueError(f"bounds must span a cube (equal grid spacing), got extents {ext}")
+    h = float(ext.mean() / (vol.shape[0] - 1))
+    return vol, b[0].copy(), h
+
+
+def _cleanup(
+    x: np.ndarray, faces: np.ndarray, *, min_component: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drop degenerate faces and tiny components; make edges and vertices manifold."""
+    if len(faces) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    tri = x[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    distinct = (
+        (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    )
+    faces = faces[distinct & (area > 1e-10)]
+    faces = faces[drop_non_manifold_edges(faces)]
+    if len(faces):
+        comp = face_components(faces)
+        size = np.bincount(comp)
+        faces = faces[size[comp] >= min_component * size.max()]
+    x, faces = compact(x, faces)
+    x, faces = split_non_manifold_vertices(x, faces)
+    return x, faces
