@@ -1,0 +1,60 @@
+"""Shared dependencies: the service container and the tenant of the caller's API key."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import APIKeyHeader
+
+from ..config import Settings
+from ..jobs import JobStore
+from ..keys import KeyRegistry
+from ..live import Live
+from ..storage import Storage
+
+
+@dataclass
+class Services:
+    """Everything a request handler needs, made once in the app's lifespan."""
+
+    settings: Settings
+    storage: Storage
+    live: Live
+    store: JobStore
+    keys: KeyRegistry
+    celery: object  # celery.Celery, used to send tasks only
+
+    def enqueue(self, tenant: str, job_id: str) -> None:
+        from worker.app import TASK_RECONSTRUCT
+
+        self.live.track_active(job_id, tenant)
+        self.celery.send_task(
+            TASK_RECONSTRUCT, args=[tenant, job_id], queue=self.settings.queue_gpu
+        )
+
+
+def get_services(request: Request) -> Services:
+    return request.app.state.services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
+
+api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="your API key")
+
+
+def get_tenant(
+    services: ServicesDep, key: Annotated[str | None, Security(api_key_header)] = None
+) -> str:
+    tenant = services.keys.tenant_for(key)
+    if tenant is None:
+        raise HTTPException(
+            status_code=401,
+            detail="missing API key (X-API-Key header)" if not key else "invalid API key",
+            headers={"WWW-Authenticate": "APIKey"},
+        )
+    return tenant
+
+
+TenantDep = Annotated[str, Depends(get_tenant)]

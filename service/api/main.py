@@ -1,0 +1,54 @@
+"""The FastAPI application: ``uvicorn service.api.main:app``."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from ..config import Settings, get_settings
+from ..jobs import JobStore
+from ..keys import KeyRegistry
+from ..live import Live
+from ..storage import make_storage
+from .deps import Services
+from .routes import downloads, health, jobs, uploads
+
+
+def make_services(settings: Settings) -> Services:
+    from worker.app import make_celery
+
+    storage = make_storage(settings)
+    live = Live.from_settings(settings)
+    return Services(
+        settings=settings,
+        storage=storage,
+        live=live,
+        store=JobStore(storage, live),
+        keys=KeyRegistry(storage, settings.api_keys, cache_s=settings.key_cache_s),
+        celery=make_celery(settings),
+    )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app; clients and servers are made in the lifespan (not at import)."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.services = make_services(settings or get_settings())
+        yield
+
+    app = FastAPI(
+        title="geola reconstruction service",
+        version="1",
+        summary="Upload LiDAR scans, poll reconstruction jobs, download meshes.",
+        lifespan=lifespan,
+    )
+    app.include_router(jobs.router)
+    app.include_router(uploads.router)
+    app.include_router(downloads.router)
+    app.include_router(health.router)
+    return app
+
+
+app = create_app()

@@ -1,0 +1,303 @@
+"""Jobs: create (streamed upload), status, list, mesh/report download, cancel, delete, retry."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, RedirectResponse, Response, StreamingResponse
+
+from ...jobs import TERMINAL, InputFile, JobRecord, new_job_id
+from ...upload import BadUpload, UploadTooLarge, parse_multipart
+from ...validation import InvalidUpload, validate_mesh, validate_scan
+from ..deps import Services, ServicesDep, TenantDep
+from ..schemas import JobList, JobPublic
+from .common import get_record, job_options, new_record, require_succeeded, safe_filename
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+_FORM_SCHEMA = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "the scan: LAS/LAZ, E57, PLY, PCD, NPY, XYZ or KITTI .bin",
+                        },
+                        "gt_mesh": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "optional ground-truth mesh (CD/F1/NC in the metrics)",
+                        },
+                        "mode": {"type": "string", "enum": ["adaptive", "baseline"]},
+                        "resolution": {
+                            "type": "integer",
+                            "description": "grid resolution (default 256)",
+                        },
+                        "formats": {"type": "string", "description": "comma list of ply, obj, glb"},
+                        "name": {"type": "string"},
+                        "tags": {"type": "string", "description": "comma list"},
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+def public(services: Services, rec: JobRecord) -> JobPublic:
+    live = None
+    if rec.state == "running":
+        try:
+            live = services.live.get_progress(rec.id)
+        except Exception:  # Redis down: the record still answers
+            live = None
+    return JobPublic.of(rec, live=live)
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=JobPublic,
+    openapi_extra=_FORM_SCHEMA,
+    summary="Upload a scan and queue a reconstruction job",
+    responses={
+        413: {"description": "upload too large"},
+        422: {"description": "bad file or options"},
+    },
+)
+async def create_job(request: Request, services: ServicesDep, tenant: TenantDep) -> JSONResponse:
+    """The body is parsed as it streams in (never held whole in memory), spooled to a temp
+    file, parsed with the pipeline's reader, stored, and only then queued."""
+    s = services.settings
+    t0 = time.perf_counter()
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > s.max_upload_bytes:
+        raise HTTPException(
+            413, f"upload of {declared} bytes exceeds the limit of {s.max_upload_bytes}"
+        )
+    try:
+        form = await parse_multipart(
+            request.headers.get("content-type", ""),
+            request.stream(),
+            limit=s.max_upload_bytes,
+            spool_dir=s.spool_dir,
+        )
+    except UploadTooLarge as exc:
+        raise HTTPException(413, str(exc)) from None
+    except BadUpload as exc:
+        raise HTTPException(422, str(exc)) from None
+    try:
+        if "file" not in form.files:
+            raise HTTPException(422, "the form has no 'file' part (the scan)")
+        f = form.fields
+        opts = job_options(
+            services,
+            mode=f.get("mode"),
+            resolution=f.get("resolution"),
+            formats=f.get("formats"),
+            name=f.get("name"),
+            tags=f.get("tags"),
+        )
+        scan = form.files["file"]
+        received = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        filename = safe_filename(scan.filename)
+        try:
+            info = await run_in_threadpool(
+                validate_scan, scan.path, filename=filename, size=scan.size
+            )
+            gt_file = form.files.get("gt_mesh")
+            if gt_file is not None:
+                gt_name = safe_filename(gt_file.filename, default="gt.obj")
+                await run_in_threadpool(
+                    validate_mesh, gt_file.path, filename=gt_name, size=gt_file.size
+                )
+        except InvalidUpload as exc:
+            raise HTTPException(422, str(exc)) from None
+        validated = time.perf_counter() - t1
+        job_id = new_job_id()
+        prefix = f"jobs/{tenant}/{job_id}/"
+        t2 = time.perf_counter()
+        inp = InputFile(
+            key=prefix + "input/" + filename,
+            filename=filename,
+            format=info.format,
+            bytes=scan.size,
+            points=info.points,
+        )
+        await run_in_threadpool(services.storage.put_file, inp.key, scan.path)
+        gt = None
+        if gt_file is not None:
+            gt = InputFile(key=prefix + "gt/" + gt_name, filename=gt_name, bytes=gt_file.size)
+            await run_in_threadpool(services.storage.put_file, gt.key, gt_file.path)
+        stored = time.perf_counter() - t2
+    finally:
+        form.cleanup()
+    timings = {"upload": round(received + stored, 4), "validate": round(validated, 4)}
+    rec = new_record(tenant, job_id, opts, inp, gt, timings)
+    await run_in_threadpool(_save_and_enqueue, services, rec)
+    return JSONResponse(
+        public(services, rec).model_dump(),
+        status_code=202,
+        headers={"Location": f"/v1/jobs/{job_id}"},
+    )
+
+
+def _save_and_enqueue(services: Services, rec: JobRecord) -> None:
+    services.store.save(rec)
+    services.enqueue(rec.tenant, rec.id)
+
+
+@router.get("", response_model=JobList, summary="List your jobs, newest first")
+def list_jobs(
+    services: ServicesDep,
+    tenant: TenantDep,
+    state: Literal["queued", "running", "succeeded", "failed", "cancelled"] | None = None,
+    tag: str | None = None,
+    name: str | None = None,
+    cursor: str | None = Query(None, description="next_cursor of the previous page"),
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+) -> JobList:
+    recs, nxt = services.store.list(
+        tenant, state=state, tag=tag, name=name, cursor=cursor, limit=limit
+    )
+    return JobList(items=[public(services, r) for r in recs], next_cursor=nxt)
+
+
+@router.get("/{job_id}", response_model=JobPublic, summary="Job status, timings, counts, metrics")
+def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
+    return public(services, get_record(services, tenant, job_id))
+
+
+@router.get(
+    "/{job_id}/mesh",
+    summary="Download the mesh (streamed, or a redirect to a presigned URL)",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}},
+        307: {"description": "presigned URL"},
+    },
+)
+def get_mesh(
+    job_id: str,
+    services: ServicesDep,
+    tenant: TenantDep,
+    format: Literal["ply", "obj", "glb"] = "ply",
+    redirect: bool | None = Query(
+        None, description="redirect to a presigned S3 URL (default: setting)"
+    ),
+) -> Response:
+    rec = get_record(services, tenant, job_id)
+    require_succeeded(rec)
+    art = rec.artifact(f"mesh.{format}")
+    if art is None:
+        raise HTTPException(404, f"job {job_id} has no {format} mesh (formats: {rec.formats})")
+    filename = f"{rec.name or rec.id}.{format}".replace('"', "")
+    want_redirect = services.settings.download_redirect if redirect is None else redirect
+    if want_redirect and services.storage.supports_presign:
+        url = services.storage.presign_get(
+            art.key, expires_s=services.settings.presign_expiry_s, filename=filename
+        )
+        return RedirectResponse(url, status_code=307)
+    return StreamingResponse(
+        services.storage.iter_bytes(art.key),
+        media_type={"obj": "text/plain", "glb": "model/gltf-binary"}.get(
+            format, "application/octet-stream"
+        ),
+        headers={
+            "Content-Length": str(art.bytes),
+            "Content-Disposition": f'attachment; filename="{filename}"',
+        },
+    )
+
+
+@router.get(
+    "/{job_id}/report", summary="The JSON report (timings, counts, options, model, quality)"
+)
+def get_report(job_id: str, services: ServicesDep, tenant: TenantDep) -> Response:
+    rec = get_record(services, tenant, job_id)
+    require_succeeded(rec)
+    art = rec.artifact("report.json")
+    if art is None:
+        raise HTTPException(404, f"job {job_id} has no report")
+    return Response(services.storage.get_bytes(art.key), media_type="application/json")
+
+
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobPublic,
+    status_code=202,
+    summary="Cancel a queued or running job",
+)
+def cancel_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
+    get_record(services, tenant, job_id)
+    services.live.request_cancel(job_id)
+
+    def change(r: JobRecord):
+        if r.state in TERMINAL:
+            return False
+        r.cancel_requested = True
+        if r.state == "queued":
+            r.state, r.stage = "cancelled", "cancelled"
+            r.error = "cancelled before it started"
+            from ...jobs import now_iso
+
+            r.finished_at = now_iso()
+        return r
+
+    rec = services.store.update(tenant, job_id, change)
+    if rec is None:
+        raise HTTPException(404, f"no job {job_id!r}")
+    if rec.state in TERMINAL and not rec.cancel_requested:
+        raise HTTPException(409, f"job {job_id} is already {rec.state}")
+    return public(services, rec)
+
+
+@router.delete("/{job_id}", status_code=204, summary="Delete a job and all its objects")
+def delete_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> Response:
+    get_record(services, tenant, job_id)
+    services.live.request_cancel(job_id)  # a running job stops at its next progress call
+    with services.live.record_lock(job_id):
+        services.store.delete(tenant, job_id)
+    services.live.clear_progress(job_id)
+    return Response(status_code=204)
+
+
+@router.post(
+    "/{job_id}/retry",
+    response_model=JobPublic,
+    status_code=202,
+    summary="Queue a failed or cancelled job again",
+)
+def retry_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
+    get_record(services, tenant, job_id)
+    flag = {}
+
+    def change(r: JobRecord):
+        if r.state not in ("failed", "cancelled"):
+            return False
+        r.state, r.stage, r.progress = "queued", "queued", 0.0
+        r.error, r.cancel_requested = None, False
+        r.started_at = r.finished_at = None
+        flag["ok"] = True
+        return r
+
+    services.live.clear_cancel(job_id)
+    rec = services.store.update(tenant, job_id, change)
+    if rec is None:
+        raise HTTPException(404, f"no job {job_id!r}")
+    if not flag:
+        raise HTTPException(
+            409, f"only failed or cancelled jobs can be retried; this one is {rec.state}"
+        )
+    services.enqueue(tenant, job_id)
+    return public(services, rec)

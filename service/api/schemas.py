@@ -1,0 +1,113 @@
+"""Request and response bodies of the API (what /docs shows)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from ..jobs import JobRecord
+
+MeshFormat = Literal["ply", "obj", "glb"]
+
+
+class ArtifactPublic(BaseModel):
+    name: str
+    kind: str
+    bytes: int
+    url: str | None = None
+
+
+class InputPublic(BaseModel):
+    filename: str
+    format: str | None = None
+    bytes: int
+    points: int | None = None
+
+
+class JobPublic(BaseModel):
+    """A job as a client sees it: no storage keys, no tenant."""
+
+    id: str
+    name: str | None
+    tags: list[str]
+    state: str
+    stage: str | None
+    progress: float = Field(description="percent, 0-100")
+    options: dict[str, Any]
+    formats: list[str]
+    input: InputPublic
+    gt: InputPublic | None
+    timings: dict[str, float] = Field(
+        description="seconds: upload, validate, queue_wait, fetch, read, patch, udf, extract, total, metrics, store, wall"
+    )
+    counts: dict[str, int]
+    metrics: dict[str, Any] = Field(
+        description="quality: mesh stats, input_to_mesh distance, gt scores (cd, f1, nc)"
+    )
+    error: str | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    updated_at: str
+    attempts: int
+    cancel_requested: bool
+    artifacts: list[ArtifactPublic]
+
+    @classmethod
+    def of(cls, rec: JobRecord, *, live: dict | None = None, base: str = "") -> JobPublic:
+        data = rec.model_dump(exclude={"tenant", "worker"})
+        data["input"] = InputPublic(**rec.input.model_dump())
+        data["gt"] = InputPublic(**rec.gt.model_dump()) if rec.gt else None
+        arts = []
+        for a in rec.artifacts:
+            url = None
+            if a.kind == "mesh":
+                url = f"{base}/v1/jobs/{rec.id}/mesh?format={a.name.rsplit('.', 1)[-1]}"
+            elif a.kind == "report":
+                url = f"{base}/v1/jobs/{rec.id}/report"
+            arts.append(ArtifactPublic(name=a.name, kind=a.kind, bytes=a.bytes, url=url))
+        data["artifacts"] = arts
+        if live and rec.state == "running":
+            data["stage"] = live.get("stage", data["stage"])
+            data["progress"] = round(100.0 * float(live.get("progress", 0.0)), 1)
+        return cls(**data)
+
+
+class JobList(BaseModel):
+    items: list[JobPublic]
+    next_cursor: str | None = Field(
+        description="pass as ?cursor= for the next page; null at the end"
+    )
+
+
+class UploadCreate(BaseModel):
+    filename: str = Field(description="the scan's file name (its suffix helps the format sniffing)")
+    size: int = Field(gt=0, description="total bytes the client will upload")
+    mode: Literal["adaptive", "baseline"] | None = None
+    resolution: int | None = None
+    formats: list[MeshFormat] = Field(default_factory=lambda: ["ply"])
+    name: str | None = None
+    tags: list[str] = Field(default_factory=list)
+
+
+class UploadPart(BaseModel):
+    part_number: int
+    url: str
+
+
+class UploadCreated(BaseModel):
+    upload_id: str
+    part_size: int
+    parts: list[UploadPart]
+    expires_in: int
+    complete_url: str
+
+
+class DownloadRequest(BaseModel):
+    ids: list[str] = Field(
+        default_factory=list, description="job ids (all must be yours and succeeded)"
+    )
+    tag: str | None = Field(default=None, description="or: every succeeded job with this tag")
+    formats: list[MeshFormat] = Field(default_factory=lambda: ["ply"])
+    include_report: bool = True

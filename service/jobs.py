@@ -1,0 +1,198 @@
+"""Job records: the JSON document in storage that is the truth about a job.
+
+A record lives at ``jobs/<tenant>/<job id>/job.json`` beside the job's input
+and artifacts, so deleting a job is deleting one prefix, and listing a
+tenant's jobs is listing one folder (tenants are isolated by key layout).
+"""
+
+from __future__ import annotations
+
+import re
+import secrets
+import time
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from .storage import NotFound, Storage
+
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+TERMINAL: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
+MESH_FORMATS = ("ply", "obj", "glb")
+_TENANT_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+_ID_RE = re.compile(r"^[0-9a-f]{20}$")
+_ID_EPOCH_MAX = 16**12 - 1
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def new_job_id() -> str:
+    """20 hex chars; lexicographic order = newest first (inverted millisecond clock).
+
+    Listing a folder in key order is then the natural "latest jobs" page, and
+    the cursor is simply the last id seen.
+    """
+    ms = int(time.time() * 1000)
+    return f"{_ID_EPOCH_MAX - ms:012x}{secrets.token_hex(4)}"
+
+
+def valid_job_id(job_id: str) -> bool:
+    return bool(_ID_RE.match(job_id))
+
+
+def check_tenant(tenant: str) -> str:
+    if not _TENANT_RE.match(tenant):
+        raise ValueError(f"tenant {tenant!r} must match {_TENANT_RE.pattern}")
+    return tenant
+
+
+class Artifact(BaseModel):
+    name: str  # mesh.ply, report.json, ...
+    key: str
+    bytes: int
+    kind: str  # mesh, report, input, gt
+
+
+class InputFile(BaseModel):
+    key: str
+    filename: str
+    format: str | None = None
+    bytes: int = 0
+    points: int | None = None
+
+
+class JobRecord(BaseModel):
+    id: str
+    tenant: str
+    name: str | None = None
+    tags: list[str] = Field(default_factory=list)
+    state: JobState = "queued"
+    stage: str | None = None
+    progress: float = 0.0  # percent
+    options: dict[str, Any] = Field(default_factory=dict)
+    formats: list[str] = Field(default_factory=lambda: ["ply"])
+    input: InputFile
+    gt: InputFile | None = None
+    timings: dict[str, float] = Field(default_factory=dict)
+    counts: dict[str, int] = Field(default_factory=dict)
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    error: str | None = None
+    created_at: str = Field(default_factory=now_iso)
+    started_at: str | None = None
+    finished_at: str | None = None
+    updated_at: str = Field(default_factory=now_iso)
+    attempts: int = 0
+    cancel_requested: bool = False
+    worker: str | None = None
+    artifacts: list[Artifact] = Field(default_factory=list)
+
+    @property
+    def prefix(self) -> str:
+        return job_prefix(self.tenant, self.id)
+
+    def artifact(self, name: str) -> Artifact | None:
+        return next((a for a in self.artifacts if a.name == name), None)
+
+
+def job_prefix(tenant: str, job_id: str) -> str:
+    return f"jobs/{check_tenant(tenant)}/{job_id}/"
+
+
+class JobStore:
+    """Reads and writes records; ``update`` serialises writers with a Redis lock.
+
+    The API (cancel, retry) and the worker (progress, results) both rewrite a
+    record; the lock turns their read-modify-write cycles into a sequence so
+    neither loses the other's fields.
+    """
+
+    def __init__(self, storage: Storage, live=None) -> None:
+        self.storage = storage
+        self.live = live
+
+    def key(self, tenant: str, job_id: str) -> str:
+        return job_prefix(tenant, job_id) + "job.json"
+
+    def get(self, tenant: str, job_id: str) -> JobRecord | None:
+        if not valid_job_id(job_id):
+            return None
+        try:
+            raw = self.storage.get_bytes(self.key(tenant, job_id))
+        except NotFound:
+            return None
+        return JobRecord.model_validate_json(raw)
+
+    def save(self, record: JobRecord) -> JobRecord:
+        record.updated_at = now_iso()
+        self.storage.put_bytes(
+            self.key(record.tenant, record.id),
+            record.model_dump_json(indent=1).encode(),
+            content_type="application/json",
+        )
+        return record
+
+    def update(
+        self, tenant: str, job_id: str, change: Callable[[JobRecord], JobRecord | None]
+    ) -> JobRecord | None:
+        """Apply ``change`` to the current record under the job's lock; None if gone.
+
+        ``change`` edits the record in place (or returns a replacement); returning
+        the sentinel ``False`` skips the write.
+        """
+
+        def run() -> JobRecord | None:
+            rec = self.get(tenant, job_id)
+            if rec is None:
+                return None
+            out = change(rec)
+            if out is False:
+                return rec
+            return self.save(out or rec)
+
+        if self.live is None:
+            return run()
+        with self.live.record_lock(job_id):
+            return run()
+
+    def delete(self, tenant: str, job_id: str) -> int:
+        return self.storage.delete_prefix(job_prefix(tenant, job_id))
+
+    def iter_ids(self, tenant: str, *, after: str | None = None) -> Iterator[str]:
+        for name in self.storage.list_dirs(f"jobs/{check_tenant(tenant)}/", start_after=after):
+            job_id = name.rstrip("/")
+            if valid_job_id(job_id):
+                yield job_id
+
+    def list(
+        self,
+        tenant: str,
+        *,
+        state: str | None = None,
+        tag: str | None = None,
+        name: str | None = None,
+        cursor: str | None = None,
+        limit: int = 50,
+    ) -> tuple[list[JobRecord], str | None]:
+        """One page of a tenant's jobs, newest first, filtered; returns (page, next cursor)."""
+        out: list[JobRecord] = []
+        last = None
+        for job_id in self.iter_ids(tenant, after=cursor):
+            last = job_id
+            rec = self.get(tenant, job_id)
+            if rec is None:
+                continue
+            if state and rec.state != state:
+                continue
+            if tag and tag not in rec.tags:
+                continue
+            if name and rec.name != name:
+                continue
+            out.append(rec)
+            if len(out) >= limit:
+                break
+        more = len(out) >= limit and last is not None
+        return out, (last if more else None)

@@ -1,0 +1,120 @@
+"""API keys: a key belongs to one tenant; only sha256 digests are ever stored.
+
+The keys are random 32-byte tokens, not passwords, so one unsalted sha256 is
+enough to make a leaked registry useless (nothing to brute-force) while
+keeping lookup a dict access. Two sources are merged: ``GEOLA_API_KEYS``
+(digest -> tenant, for deployments) and the registry object
+``_system/api-keys.json`` in storage, which ``python -m service.keys create``
+edits.
+
+Usage: ``python -m service.keys create TENANT`` (prints a new key once),
+``python -m service.keys hash KEY``, ``python -m service.keys list``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import secrets
+import sys
+import time
+
+from .jobs import check_tenant, now_iso
+from .storage import NotFound, Storage
+
+REGISTRY_KEY = "_system/api-keys.json"
+
+
+def hash_key(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def new_key() -> str:
+    return "gk_" + secrets.token_urlsafe(32)
+
+
+class KeyRegistry:
+    """Resolves a presented key to its tenant; re-reads storage every ``cache_s``."""
+
+    def __init__(self, storage: Storage, seeded: dict[str, str], *, cache_s: float = 5.0) -> None:
+        self.storage = storage
+        self.seeded = dict(seeded)
+        self.cache_s = cache_s
+        self._stored: dict[str, str] = {}
+        self._loaded_at = -1e9
+
+    def _load(self) -> dict[str, dict]:
+        try:
+            return json.loads(self.storage.get_bytes(REGISTRY_KEY))
+        except NotFound:
+            return {}
+
+    def tenant_for(self, key: str | None) -> str | None:
+        if not key:
+            return None
+        digest = hash_key(key)
+        if digest in self.seeded:
+            return self.seeded[digest]
+        if time.monotonic() - self._loaded_at > self.cache_s:
+            self._stored = {d: v["tenant"] for d, v in self._load().items()}
+            self._loaded_at = time.monotonic()
+        return self._stored.get(digest)
+
+    def create(self, tenant: str, *, label: str | None = None) -> str:
+        """Add a new key for ``tenant`` to the storage registry; returns the plain key."""
+        check_tenant(tenant)
+        key = new_key()
+        reg = self._load()
+        reg[hash_key(key)] = {"tenant": tenant, "label": label, "created_at": now_iso()}
+        self.storage.put_bytes(REGISTRY_KEY, json.dumps(reg, indent=1).encode())
+        self._loaded_at = -1e9
+        return key
+
+    def revoke(self, digest_prefix: str) -> int:
+        reg = self._load()
+        gone = [d for d in reg if d.startswith(digest_prefix)]
+        for d in gone:
+            del reg[d]
+        self.storage.put_bytes(REGISTRY_KEY, json.dumps(reg, indent=1).encode())
+        self._loaded_at = -1e9
+        return len(gone)
+
+    def entries(self) -> dict[str, dict]:
+        return self._load()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .config import get_settings
+    from .storage import make_storage
+
+    parser = argparse.ArgumentParser(
+        prog="python -m service.keys", description=__doc__.split("\n")[0]
+    )
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("create", help="create a key for a tenant and print it (once)")
+    c.add_argument("tenant")
+    c.add_argument("--label")
+    h = sub.add_parser("hash", help="print the sha256 digest of a key (for GEOLA_API_KEYS)")
+    h.add_argument("key")
+    sub.add_parser("list", help="list stored digests (prefixes) and tenants")
+    r = sub.add_parser("revoke", help="remove stored keys whose digest starts with PREFIX")
+    r.add_argument("prefix")
+    args = parser.parse_args(argv)
+    if args.cmd == "hash":
+        print(hash_key(args.key))
+        return 0
+    settings = get_settings()
+    reg = KeyRegistry(make_storage(settings), settings.api_keys)
+    if args.cmd == "create":
+        print(reg.create(args.tenant, label=args.label))
+    elif args.cmd == "list":
+        for digest, v in reg.entries().items():
+            print(f"{digest[:12]}  {v['tenant']}  {v.get('label') or ''}  {v['created_at']}")
+    elif args.cmd == "revoke":
+        print(f"revoked {reg.revoke(args.prefix)} key(s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""Live job state in Redis: progress, cancel flags, record locks, run leases.
+
+Nothing here is the source of truth (the job record in storage is): losing
+Redis loses at most the progress of running jobs, never a finished one.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+from contextlib import contextmanager
+
+import redis
+
+
+class Live:
+    """Key helpers under one prefix (tests use their own prefix and DB)."""
+
+    def __init__(self, client: redis.Redis, prefix: str = "geola:") -> None:
+        self.r = client
+        self.p = prefix
+
+    @classmethod
+    def from_settings(cls, settings) -> Live:
+        client = redis.Redis.from_url(
+            settings.redis_url, socket_timeout=5, socket_connect_timeout=3, decode_responses=True
+        )
+        return cls(client, settings.redis_prefix)
+
+    # progress ----------------------------------------------------------------
+    def set_progress(self, job_id: str, stage: str, fraction: float, *, ttl: int = 86400) -> None:
+        key = f"{self.p}progress:{job_id}"
+        self.r.set(
+            key, json.dumps({"stage": stage, "progress": fraction, "at": time.time()}), ex=ttl
+        )
+
+    def get_progress(self, job_id: str) -> dict | None:
+        raw = self.r.get(f"{self.p}progress:{job_id}")
+        return json.loads(raw) if raw else None
+
+    def clear_progress(self, job_id: str) -> None:
+        self.r.delete(f"{self.p}progress:{job_id}")
+
+    # cancel ------------------------------------------------------------------
+    def request_cancel(self, job_id: str, *, ttl: int = 7 * 86400) -> None:
+        self.r.set(f"{self.p}cancel:{job_id}", "1", ex=ttl)
+
+    def cancel_requested(self, job_id: str) -> bool:
+        return bool(self.r.exists(f"{self.p}cancel:{job_id}"))
+
+    def clear_cancel(self, job_id: str) -> None:
+        self.r.delete(f"{self.p}cancel:{job_id}")
+
+    # record lock: serialises read-modify-write of one job record -------------
+    @contextmanager
+    def record_lock(self, job_id: str, *, timeout: float = 30.0):
+        lock = self.r.lock(f"{self.p}lock:{job_id}", timeout=timeout, blocking_timeout=timeout)
+        if not lock.acquire():
+            raise TimeoutError(f"could not lock job {job_id} within {timeout} s")
+        try:
+            yield
+        finally:
+            try:
+                lock.release()
+            except redis.exceptions.LockError:
+                pass  # expired meanwhile: the write still happened atomically
+
+    # run lease: which worker runs a job; refreshed by a heartbeat -------------
+    def acquire_run(self, job_id: str, owner: str, *, ttl: float) -> str | None:
+        token = f"{owner}:{secrets.token_hex(4)}"
+        ok = self.r.set(f"{self.p}run:{job_id}", token, nx=True, px=int(ttl * 1000))
+        if ok:
+            self.r.sadd(f"{self.p}active", job_id)
+            return token
+        return None
+
+    def refresh_run(self, job_id: str, token: str, *, ttl: float) -> bool:
+        key = f"{self.p}run:{job_id}"
+        script = (
+            "if redis.call('get', KEYS[1]) == ARGV[1] then "
+            "return redis.call('pexpire', KEYS[1], ARGV[2]) else return 0 end"
+        )
+        return bool(self.r.eval(script, 1, key, token, int(ttl * 1000)))
+
+    def release_run(self, job_id: str, token: str) -> None:
+        key = f"{self.p}run:{job_id}"
+        script = (
+            "if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) "
+            "else return 0 end"
+        )
+        self.r.eval(script, 1, key, token)
+        self.r.srem(f"{self.p}active", job_id)
+
+    def run_owner(self, job_id: str) -> str | None:
+        return self.r.get(f"{self.p}run:{job_id}")
+
+    def active_jobs(self) -> set[str]:
+        return set(self.r.smembers(f"{self.p}active"))
+
+    def forget_active(self, job_id: str) -> None:
+        self.r.srem(f"{self.p}active", job_id)
+
+    def track_active(self, job_id: str, tenant: str) -> None:
+        """Remember a job that was sent to a queue (the reaper's list of candidates)."""
+        self.r.sadd(f"{self.p}active", job_id)
+        self.r.hset(f"{self.p}tenant", job_id, tenant)
+
+    def tenant_of(self, job_id: str) -> str | None:
+        return self.r.hget(f"{self.p}tenant", job_id)
+
+    def ping(self) -> float:
+        t = time.perf_counter()
+        self.r.ping()
+        return time.perf_counter() - t

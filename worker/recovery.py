@@ -1,0 +1,67 @@
+"""Requeue jobs whose worker died: record says running, but nobody holds the run lease.
+
+With late acks Celery would redeliver such a job by itself, but only after the
+broker's visibility timeout, which must exceed the longest job (hours). The
+lease (refreshed every few seconds by the running worker) tells a dead worker
+from a slow one within ``heartbeat_ttl_s``, so a restarted worker picks the job
+up at once. A later redelivery of the original message then finds the job
+finished (or leased) and does nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from service.jobs import TERMINAL, JobRecord, JobStore
+
+log = logging.getLogger("geola.worker")
+
+
+def recover_orphans(store: JobStore, live, send) -> list[str]:
+    """Requeue orphaned running jobs; ``send(tenant, job_id)`` enqueues one. Returns their ids."""
+    requeued = []
+    for job_id in sorted(live.active_jobs()):
+        tenant = live.tenant_of(job_id)
+        if tenant is None:
+            live.forget_active(job_id)
+            continue
+        if live.run_owner(job_id) is not None:
+            continue  # a live worker holds it
+        flag = {}
+
+        def change(r: JobRecord, flag=flag, job_id=job_id):
+            if r.state != "running" or live.run_owner(job_id) is not None:
+                return False
+            r.state, r.stage = "queued", "requeued after worker loss"
+            flag["requeue"] = True
+            return r
+
+        rec = store.update(tenant, job_id, change)
+        if rec is None or rec.state in TERMINAL:
+            live.forget_active(job_id)
+            continue
+        if flag.get("requeue"):
+            send(tenant, job_id)
+            requeued.append(job_id)
+            log.warning("requeued orphaned job %s (tenant %s)", job_id, tenant)
+    return requeued
+
+
+class Reaper(threading.Thread):
+    """Runs :func:`recover_orphans` every ``interval`` s in the worker's main process."""
+
+    def __init__(self, make_resources, send, interval: float) -> None:
+        super().__init__(daemon=True, name="geola-reaper")
+        self.make_resources, self.send, self.interval = make_resources, send, interval
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        while True:
+            try:
+                store, live = self.make_resources()
+                recover_orphans(store, live, self.send)
+            except Exception:
+                log.warning("orphan recovery pass failed", exc_info=True)
+            if self.stopped.wait(self.interval):
+                return

@@ -1,0 +1,269 @@
+"""One job, start to finish: fetch input, reconstruct, store artifacts, update the record.
+
+Kept apart from the Celery task so the rules (idempotence, leases, cancel)
+read as plain code. Every output key is a function of the job id alone, so a
+redelivered job overwrites the same objects and never adds a second copy.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.jobs import TERMINAL, Artifact, JobRecord, JobStore, now_iso
+
+log = logging.getLogger("geola.worker")
+
+
+class JobCancelled(Exception):
+    """Raised from the progress callback: the client asked to cancel."""
+
+
+class LeaseLost(Exception):
+    """Raised from the progress callback: another worker took over this job."""
+
+
+class _Heartbeat(threading.Thread):
+    """Keeps the run lease alive while the pipeline computes (which may not call back)."""
+
+    def __init__(self, live, job_id: str, token: str, ttl: float) -> None:
+        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
+        self.live, self.job_id, self.token, self.ttl = live, job_id, token, ttl
+        self.stopped = threading.Event()
+        self.lost = False
+
+    def run(self) -> None:
+        while not self.stopped.wait(self.ttl / 3):
+            try:
+                if not self.live.refresh_run(self.job_id, self.token, ttl=self.ttl):
+                    self.lost = True
+                    return
+            except Exception:  # Redis blip: try again next beat
+                log.warning("heartbeat for %s failed", self.job_id, exc_info=True)
+
+
+class _Progress:
+    """The pipeline callback: live progress to Redis, throttled writes to the record,
+    and the cooperative cancel check (a raise here aborts the pipeline)."""
+
+    def __init__(self, store: JobStore, live, rec: JobRecord, hb: _Heartbeat, interval: float):
+        self.store, self.live, self.rec, self.hb = store, live, rec, hb
+        self.interval = interval
+        self.stage: str | None = None
+        self.last_write = 0.0
+        self.last_live = 0.0
+        self.stage_started: dict[str, float] = {}
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.monotonic()
+        if self.hb.lost:
+            raise LeaseLost(self.rec.id)
+        if now - self.last_live >= 0.2 or stage != self.stage:
+            self.last_live = now
+            if self.live.cancel_requested(self.rec.id):
+                raise JobCancelled(self.rec.id)
+            self.live.set_progress(self.rec.id, stage, float(fraction))
+        if stage != self.stage or now - self.last_write >= self.interval:
+            self.stage = stage
+            self.last_write = now
+            pct = round(100.0 * min(max(float(fraction), 0.0), 1.0), 1)
+
+            def change(r: JobRecord):
+                if r.state != "running":
+                    return False
+                r.stage, r.progress = stage, pct
+                return r
+
+            if self.store.update(self.rec.tenant, self.rec.id, change) is None:
+                raise JobCancelled(self.rec.id)  # deleted meanwhile
+
+
+def run_job(
+    tenant: str,
+    job_id: str,
+    *,
+    settings,
+    store: JobStore,
+    live,
+    owner: str,
+) -> str:
+    """Run one job; returns what happened ("succeeded", "skipped: ...", "cancelled", "failed").
+
+    Raises TransientStorageError (the task retries with backoff) and lets
+    anything raised by the pipeline other than a cancel become a failed record.
+    """
+    rec = store.get(tenant, job_id)
+    if rec is None:
+        live.forget_active(job_id)
+        return "skipped: no such job (deleted)"
+    if rec.state in TERMINAL:
+        live.forget_active(job_id)
+        return f"skipped: already {rec.state}"
+    if rec.cancel_requested or live.cancel_requested(job_id):
+        _finish(store, live, rec, "cancelled", error="cancelled before it started")
+        return "cancelled"
+    token = live.acquire_run(job_id, owner, ttl=settings.heartbeat_ttl_s)
+    if token is None:
+        return f"skipped: running on {live.run_owner(job_id)}"
+    hb = _Heartbeat(live, job_id, token, settings.heartbeat_ttl_s)
+    hb.start()
+    try:
+        return _run_leased(rec, settings=settings, store=store, live=live, owner=owner, hb=hb)
+    finally:
+        hb.stopped.set()
+        live.release_run(job_id, token)
+
+
+def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, hb) -> str:
+    from pipeline.io import read_points
+    from pipeline.reconstruct import ReconstructOptions, reconstruct, save_mesh
+
+    from .quality import gt_scores, input_distance, mesh_stats
+
+    started = time.time()
+    wait = max(0.0, started - _parse_time(rec.created_at) - rec.timings.get("upload", 0.0))
+
+    def start(r: JobRecord):
+        r.state, r.stage, r.progress = "running", "fetch", 0.0
+        r.started_at, r.finished_at, r.error = now_iso(), None, None
+        r.attempts += 1
+        r.worker = owner
+        r.timings["queue_wait"] = round(wait, 3)
+        return r
+
+    rec = store.update(rec.tenant, rec.id, start)
+    if rec is None:
+        return "skipped: deleted"
+    live.set_progress(rec.id, "fetch", 0.0)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix=f"geola-job-{rec.id}-") as tmp:
+        tmpd = Path(tmp)
+        src = tmpd / Path(rec.input.filename).name
+        store.storage.get_file(rec.input.key, src)
+        gt_path = None
+        if rec.gt is not None:
+            gt_path = tmpd / ("gt-" + Path(rec.gt.filename).name)
+            store.storage.get_file(rec.gt.key, gt_path)
+        fetch_s = time.perf_counter() - t0
+        options = ReconstructOptions(
+            mode=rec.options.get("mode", settings.default_mode),
+            resolution=int(rec.options.get("resolution", settings.default_resolution)),
+            device=settings.device,
+            weights=settings.weights,
+        )
+        progress = _Progress(store, live, rec, hb, settings.progress_write_interval_s)
+        try:
+            cloud = read_points(src)
+            result = reconstruct(cloud, options, progress=progress)
+        except JobCancelled:
+            _finish(store, live, rec, "cancelled", error="cancelled while running")
+            return "cancelled"
+        except LeaseLost:
+            return "skipped: lease lost to another worker"
+        except Exception as exc:
+            log.exception("job %s failed", rec.id)
+            _finish(store, live, rec, "failed", error=f"{type(exc).__name__}: {exc}")
+            return "failed"
+        live.set_progress(rec.id, "store", 1.0)
+        t1 = time.perf_counter()
+        v = np.asarray(result.vertices, dtype=np.float64)
+        f = np.asarray(result.faces, dtype=np.int64)
+        quality: dict = {"mesh": mesh_stats(v, f)}
+        if len(f):
+            quality["input_to_mesh"] = input_distance(
+                cloud.points, v - cloud.offset, f, max_points=settings.metrics_max_points
+            )
+        if gt_path is not None:
+            quality["gt"] = gt_scores(v, f, str(gt_path), n_samples=settings.gt_metric_samples)
+        metrics_s = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        artifacts: list[Artifact] = []
+        for fmt in rec.formats:
+            out = tmpd / f"mesh.{fmt}"
+            save_mesh(v, f, out)
+            key = rec.prefix + out.name
+            size = store.storage.put_file(key, out, content_type=_CONTENT_TYPES[fmt])
+            artifacts.append(Artifact(name=out.name, key=key, bytes=size, kind="mesh"))
+        report = dict(result.report)
+        report["job"] = {
+            "id": rec.id,
+            "name": rec.name,
+            "tags": rec.tags,
+            "input": rec.input.filename,
+        }
+        report["quality"] = quality
+        body = json.dumps(report, indent=1, default=_json_default).encode()
+        store.storage.put_bytes(rec.prefix + "report.json", body, content_type="application/json")
+        artifacts.append(
+            Artifact(
+                name="report.json", key=rec.prefix + "report.json", bytes=len(body), kind="report"
+            )
+        )
+        store_s = time.perf_counter() - t2
+
+    timings = {k: float(x) for k, x in (result.report.get("timings") or {}).items()}
+    timings.update(fetch=fetch_s, metrics=metrics_s, store=store_s)
+    counts = {k: int(x) for k, x in (result.report.get("counts") or {}).items()}
+    counts.setdefault("vertices", int(len(v)))
+    counts.setdefault("faces", int(len(f)))
+    counts["points_input"] = int(len(cloud.points))
+
+    def done(r: JobRecord):
+        r.state, r.stage, r.progress = "succeeded", "done", 100.0
+        r.finished_at = now_iso()
+        r.timings.update({k: round(x, 4) for k, x in timings.items()})
+        r.timings["wall"] = round(time.time() - started, 4)
+        r.counts, r.metrics = counts, quality
+        keep = [a for a in r.artifacts if a.kind in ("input", "gt")]
+        r.artifacts = keep + artifacts
+        return r
+
+    if store.update(rec.tenant, rec.id, done) is None:
+        # deleted while we ran: remove what we just wrote so nothing is left behind
+        store.storage.delete_prefix(rec.prefix)
+        return "skipped: deleted while running"
+    live.clear_progress(rec.id)
+    live.forget_active(rec.id)
+    return "succeeded"
+
+
+_CONTENT_TYPES = {
+    "ply": "application/octet-stream",
+    "obj": "text/plain",
+    "glb": "model/gltf-binary",
+}
+
+
+def _finish(store: JobStore, live, rec: JobRecord, state: str, *, error: str | None) -> None:
+    def change(r: JobRecord):
+        r.state, r.error, r.finished_at = state, error, now_iso()
+        if state == "cancelled":
+            r.stage = "cancelled"
+        return r
+
+    store.update(rec.tenant, rec.id, change)
+    live.clear_progress(rec.id)
+    live.clear_cancel(rec.id)
+    live.forget_active(rec.id)
+
+
+def _parse_time(iso: str) -> float:
+    from datetime import datetime
+
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    return str(obj)

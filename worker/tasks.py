@@ -1,0 +1,78 @@
+"""Celery tasks: ``geola.reconstruct`` (gpu queue) and ``geola.recover`` (cpu queue)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+
+from celery.signals import worker_ready, worker_shutdown
+
+from service.config import get_settings
+from service.jobs import JobStore
+from service.live import Live
+from service.storage import TransientStorageError, make_storage
+
+from .app import TASK_RECONSTRUCT, TASK_RECOVER, celery_app
+from .recovery import Reaper, recover_orphans
+from .runner import run_job
+
+log = logging.getLogger("geola.worker")
+_resources: dict[int, tuple[JobStore, Live]] = {}
+_settings = get_settings()
+
+
+def resources() -> tuple[JobStore, Live]:
+    """Storage and Redis clients for this process (made after fork: clients don't survive it)."""
+    pid = os.getpid()
+    if pid not in _resources:
+        live = Live.from_settings(_settings)
+        _resources[pid] = (JobStore(make_storage(_settings), live), live)
+    return _resources[pid]
+
+
+def enqueue(tenant: str, job_id: str) -> None:
+    celery_app.send_task(TASK_RECONSTRUCT, args=[tenant, job_id], queue=_settings.queue_gpu)
+
+
+@celery_app.task(
+    name=TASK_RECONSTRUCT,
+    bind=True,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    autoretry_for=(TransientStorageError,),
+    retry_backoff=2,
+    retry_backoff_max=120,
+    retry_jitter=True,
+    max_retries=_settings.storage_retries,
+)
+def reconstruct_job(self, tenant: str, job_id: str) -> str:
+    """Run one job (idempotent: outputs are keyed by the job id; a finished job is skipped)."""
+    store, live = resources()
+    owner = f"{self.request.hostname or socket.gethostname()}:{os.getpid()}"
+    outcome = run_job(tenant, job_id, settings=_settings, store=store, live=live, owner=owner)
+    log.info("job %s: %s", job_id, outcome)
+    return outcome
+
+
+@celery_app.task(name=TASK_RECOVER)
+def recover() -> list[str]:
+    """One orphan-recovery pass on demand (the reaper thread runs it periodically)."""
+    store, live = resources()
+    return recover_orphans(store, live, enqueue)
+
+
+_reaper: Reaper | None = None
+
+
+@worker_ready.connect
+def _start_reaper(**_kw) -> None:
+    global _reaper
+    _reaper = Reaper(resources, enqueue, _settings.recovery_interval_s)
+    _reaper.start()
+
+
+@worker_shutdown.connect
+def _stop_reaper(**_kw) -> None:
+    if _reaper is not None:
+        _reaper.stopped.set()
