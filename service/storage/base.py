@@ -69,6 +69,8 @@ class Storage(abc.ABC):
         """Names of the immediate "folders" under ``prefix`` (ending in /), in key order.
 
         ``start_after`` is a folder name; listing resumes after it (cursor pagination).
+        Some S3 servers (SeaweedFS) keep a folder after its last object is deleted,
+        so callers must skip folders that turn out empty.
         """
 
     @abc.abstractmethod

@@ -107,7 +107,8 @@ class LocalStorage(Storage):
             return iter(())
         names = sorted(e.name + "/" for e in os.scandir(folder) if e.is_dir())
         if start_after is not None:
-            names = [n for n in names if n > start_after]
+            after = start_after.rstrip("/") + "/"
+            names = [n for n in names if n > after]
         return iter(names)
 
     def delete(self, key: str) -> None:

@@ -175,7 +175,7 @@ class S3Storage(Storage):
             for page in pages:
                 for cp in page.get("CommonPrefixes", []):
                     name = cp["Prefix"][len(prefix) :]
-                    if start_after is None or name > start_after:
+                    if start_after is None or name > start_after.rstrip("/") + "/":
                         yield name
 
     def delete(self, key: str) -> None:

@@ -1,0 +1,35 @@
+"""Settings parse from the environment and refuse unsafe values."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+from pydantic import ValidationError
+
+from service.config import Settings
+
+
+def test_api_keys_from_env_json(monkeypatch):
+    digest = hashlib.sha256(b"k").hexdigest()
+    monkeypatch.setenv("GEOLA_API_KEYS", json.dumps({digest: "acme"}))
+    monkeypatch.setenv("GEOLA_MAX_UPLOAD_BYTES", "1000")
+    s = Settings()
+    assert s.api_keys == {digest: "acme"}
+    assert s.max_upload_bytes == 1000
+
+
+def test_plain_keys_refused():
+    with pytest.raises(ValidationError, match="sha256"):
+        Settings(api_keys={"plain-key": "acme"})
+
+
+def test_visibility_timeout_must_exceed_job_limit():
+    with pytest.raises(ValidationError, match="VISIBILITY"):
+        Settings(visibility_timeout_s=100, job_time_limit_s=200)
+
+
+def test_changethis_secret_refused():
+    with pytest.raises(ValidationError, match="changethis"):
+        Settings(storage_backend="s3", s3_access_key="changethis", s3_secret_key="x")
