@@ -1,0 +1,557 @@
+"""Synthetic local patches with exact unsigned distances, for training and testing the network.
+
+Families (LoSF-UDF's, plus what real scans need), each a union of one or two
+height-field *sheets* ``z = f(x, y)`` in their own frames, cut to a domain:
+
+- ``smooth``: quadrics ``z = (k1 x^2 + k2 y^2) / 2``, ``k1, k2 ~ U(-30, 40)`` (world
+  units at ``r = 0.05``);
+- ``sharp``: ``z = -s g(x, y)``, ``s ~ U(0.2, 5)``, with ``g`` a crease
+  ``|k x - y| / sqrt(1 + k^2)``, a cone ``sqrt(x^2 + y^2)``, a corner
+  ``max(|x|, |y|)`` or a saddle-like corner ``|x| - |y|`` (convex along x, concave
+  along y); queries on both sides (the reference samples the convex side only);
+- ``boundary``: a quadric or plane cut by a line or a circle passing within
+  0.7 r of the patch centre (an open boundary);
+- ``two_sheet``: two close sheets, parallel (gap ``0.1 r .. 1 r``) or crossing
+  (angle 15-90 degrees), the layer-mixing case.
+
+The ground truth is the distance to the *clean* surface (noise and outliers are
+applied to the points only), found per sheet by a coarse grid over the domain
+(spacing r/16) and 10 levels of 3 x 3 local refinement in the parameter plane
+(final step r/16384). It only ever accepts improvements, so it never
+under-estimates the distance, and it matches closed forms (plane, cone,
+half-plane, parallel planes) to < 1e-4 r (``tests/pipeline/udf/test_synthetic.py``),
+two orders of magnitude below the network's error.
+
+Patches are built as the pipeline builds them: points within r of the query,
+a random or farthest-point subsample to K when there are more, padding with
+the centroid or with duplicated points when fewer; then a uniform random
+rotation (SO(3), from scipy) of the query and its patch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+FAMILIES: tuple[str, ...] = ("smooth", "sharp", "boundary", "two_sheet")
+SHARP_KINDS: tuple[str, ...] = ("crease", "cone", "corner", "saddle")
+
+
+@dataclass
+class SyntheticConfig:
+    """Distribution of the synthetic patches. Lengths in units of ``r`` unless noted."""
+
+    r: float = 0.05  # world patch radius (LoSF's training radius)
+    k: int = 128
+    families: dict[str, float] = field(
+        default_factory=lambda: {"smooth": 0.3, "sharp": 0.3, "boundary": 0.2, "two_sheet": 0.2}
+    )
+    n_in: tuple[float, float] = (12.0, 1000.0)  # log-uniform target points in the r-ball
+    noise_p: float = 0.5  # fraction of surfaces with Gaussian noise
+    noise_max: float = 0.1  # sigma ~ U(0, noise_max) r
+    noise_min: float = 0.0
+    outlier_p: float = 0.2
+    outlier_max: float = 0.1  # fraction of the K points replaced by uniform points in the ball
+    nonuniform_p: float = 0.5  # density gradient or scan-line stripes
+    fps_p: float = 0.5  # farthest-point (else random) subsample when > K neighbours
+    centroid_pad_p: float = 0.5  # centroid (else duplicate) padding when < K neighbours
+    min_points: int = 8  # fewer neighbours: the pipeline drops the query
+    queries_per_surface: int = 4
+
+
+@dataclass
+class PatchSet:
+    """A batch of patches with their ground truth.
+
+    Attributes
+    ----------
+    queries : (n, 3) float32
+    patches : (n, K, 3) float32
+    udf : (n,) float32
+        Exact distance from the query to the clean surface, world units.
+    family : (n,) int8
+        Index into :data:`FAMILIES`.
+    noise : (n,) float32
+        Noise sigma in units of r.
+    n_neighbours : (n,) int32
+        Points within r before resampling to K.
+    """
+
+    queries: np.ndarray
+    patches: np.ndarray
+    udf: np.ndarray
+    family: np.ndarray
+    noise: np.ndarray
+    n_neighbours: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.udf)
+
+    @staticmethod
+    def concat(parts: list[PatchSet]) -> PatchSet:
+        return PatchSet(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
+
+    def take(self, idx: np.ndarray | slice) -> PatchSet:
+        return PatchSet(*(getattr(self, f)[idx] for f in _FIELDS))
+
+
+_FIELDS = ("queries", "patches", "udf", "family", "noise", "n_neighbours")
+
+
+# ----------------------------------------------------------------------------- sheets
+@dataclass
+class _Sheets:
+    """``n`` surfaces of ``s`` sheets each, all of one height-function kind per sheet slot."""
+
+    kinds: list[str]  # per sheet slot
+    params: np.ndarray  # (n, s, 3) per-kind parameters
+    rot: np.ndarray  # (n, s, 3, 3) local-to-world rotation of each sheet
+    shift: np.ndarray  # (n, s, 3) local origin in world coordinates
+    radius: float  # domain disk radius in the local plane (world units)
+    cut: np.ndarray  # (n, s, 5): type (0 none, 1 line, 2 circle), a, b, c, keep-sign
+
+
+def _height(kind: str, prm: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``f(x, y)`` for one kind; ``prm`` broadcasts against ``x`` (parameters on the last axis)."""
+    p0, p1 = prm[..., 0], prm[..., 1]
+    if kind == "quadric":
+        return 0.5 * (p0 * x * x + p1 * y * y)
+    if kind == "crease":
+        return -p0 * np.abs(p1 * x - y) / np.sqrt(1.0 + p1 * p1)
+    if kind == "cone":
+        return -p0 * np.sqrt(x * x + y * y)
+    if kind == "corner":
+        return -p0 * np.maximum(np.abs(x), np.abs(y))
+    if kind == "saddle":
+        return p0 * (np.abs(x) - np.abs(y))
+    raise ValueError(f"unknown sheet kind {kind!r}")
+
+
+def _inside(sheets: _Sheets, j: int, x: np.ndarray, y: np.ndarray, pad: int) -> np.ndarray:
+    """Whether local (x, y) of sheet ``j`` lies in its domain; ``pad`` extra axes after n."""
+    cut = sheets.cut[:, j].reshape((-1,) + (1,) * pad + (5,))
+    ok = x * x + y * y <= sheets.radius**2
+    typ, a, b, c, sgn = (cut[..., i] for i in range(5))
+    line = (a * x + b * y - c) * sgn <= 0
+    circ = ((x - a) ** 2 + (y - b) ** 2 - c * c) * sgn <= 0
+    return ok & np.where(typ == 1, line, True) & np.where(typ == 2, circ, True)
+
+
+def _to_local(sheets: _Sheets, j: int, pts: np.ndarray) -> np.ndarray:
+    """World (n, ..., 3) -> local frame of sheet ``j``."""
+    rot, shift = sheets.rot[:, j], sheets.shift[:, j]
+    extra = pts.ndim - 2
+    sh = shift.reshape((-1,) + (1,) * extra + (3,))
+    return np.einsum("n...i,nij->n...j", pts - sh, rot)  # R^T (p - t)
+
+
+def _to_world(sheets: _Sheets, j: int, loc: np.ndarray) -> np.ndarray:
+    rot, shift = sheets.rot[:, j], sheets.shift[:, j]
+    extra = loc.ndim - 2
+    return np.einsum("nij,n...j->n...i", rot, loc) + shift.reshape((-1,) + (1,) * extra + (3,))
+
+
+_COARSE_STEP = 1.0 / 16.0  # in units of r
+_LEVELS = 10
+
+
+def _coarse_grid(radius: float, r: float) -> np.ndarray:
+    h = _COARSE_STEP * r
+    t = np.arange(-radius, radius + h / 2, h)
+    gx, gy = np.meshgrid(t, t, indexing="ij")
+    keep = gx**2 + gy**2 <= radius**2 + 1e-12
+    return np.stack([gx[keep], gy[keep]], axis=-1)  # (g, 2)
+
+
+def surface_distance(sheets: _Sheets, queries: np.ndarray, r: float) -> np.ndarray:
+    """Exact (to < 1e-4 r) distance from world queries (n, m, 3) to the clean surfaces.
+
+    Per sheet: nearest point of a coarse grid in the parameter plane, then ten
+    3 x 3 refinements halving the step; a candidate replaces the current foot
+    point only when it lies in the domain and is closer.
+    """
+    n, m, _ = queries.shape
+    grid = _coarse_grid(sheets.radius, r)
+    best = np.full((n, m), np.inf)
+    offs = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], indexing="ij"), -1).reshape(
+        9, 2
+    )
+    for j, kind in enumerate(sheets.kinds):
+        ql = _to_local(sheets, j, queries)  # (n, m, 3)
+        prm = sheets.params[:, j][:, None, :]
+        gz = _height(kind, prm, grid[None, :, 0], grid[None, :, 1])  # (n, g)
+        ok = _inside(sheets, j, grid[None, :, 0], grid[None, :, 1], pad=1)
+        gp = np.concatenate([np.broadcast_to(grid, gz.shape + (2,)), gz[..., None]], -1)
+        d2 = ((ql[:, :, None, :] - gp[:, None, :, :]) ** 2).sum(-1)  # (n, m, g)
+        d2 = np.where(ok[:, None, :], d2, np.inf)
+        arg = d2.argmin(-1)
+        cur = np.take_along_axis(d2, arg[..., None], -1)[..., 0]
+        uv = grid[arg]  # (n, m, 2)
+        step = _COARSE_STEP * r
+        prm4 = sheets.params[:, j][:, None, None, :]
+        for _ in range(_LEVELS):
+            step *= 0.5
+            cand = uv[:, :, None, :] + step * offs  # (n, m, 9, 2)
+            cz = _height(kind, prm4, cand[..., 0], cand[..., 1])
+            cok = _inside(sheets, j, cand[..., 0], cand[..., 1], pad=2)
+            cd2 = ((ql[:, :, None, :2] - cand) ** 2).sum(-1) + (ql[:, :, None, 2] - cz) ** 2
+            cd2 = np.where(cok, cd2, np.inf)
+            a = cd2.argmin(-1)
+            cbest = np.take_along_axis(cd2, a[..., None], -1)[..., 0]
+            better = cbest < cur
+            uv = np.where(
+                better[..., None], np.take_along_axis(cand, a[..., None, None], 2)[:, :, 0], uv
+            )
+            cur = np.where(better, cbest, cur)
+        best = np.minimum(best, cur)
+    return np.sqrt(best)
+
+
+def _sample_points(
+    sheets: _Sheets, rng: np.random.Generator, n_in: np.ndarray, cfg: SyntheticConfig, n_cand: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the sheets (n, s * n_cand, 3) world and a validity mask, area density set by ``n_in``.
+
+    Candidates are uniform in each sheet's parameter disk and kept with a
+    probability proportional to the area element, so the density per unit area
+    is ``n_in / (pi r^2)`` (capped where the surface is too steep), times an
+    optional density gradient or scan-line stripe pattern.
+    """
+    n = sheets.params.shape[0]
+    r, R = cfg.r, sheets.radius
+    pts, masks = [], []
+    lam_xy = n_cand / (np.pi * R * R)  # candidate density in the plane
+    rho = n_in / (np.pi * r * r)  # wanted density per unit area, (n,)
+    for j, kind in enumerate(sheets.kinds):
+        rad = R * np.sqrt(rng.random((n, n_cand)))
+        ang = rng.random((n, n_cand)) * 2 * np.pi
+        x, y = rad * np.cos(ang), rad * np.sin(ang)
+        prm = sheets.params[:, j][:, None, :]
+        z = _height(kind, prm, x, y)
+        e = 1e-6
+        fx = (_height(kind, prm, x + e, y) - _height(kind, prm, x - e, y)) / (2 * e)
+        fy = (_height(kind, prm, x, y + e) - _height(kind, prm, x, y - e)) / (2 * e)
+        jac = np.sqrt(1 + fx * fx + fy * fy)
+        p_keep = rho[:, None] * jac / lam_xy
+        # non-uniform density: gradient exp(beta u.x / r) or stripes along u
+        u_ang = rng.random(n)[:, None] * 2 * np.pi
+        proj = (np.cos(u_ang) * x + np.sin(u_ang) * y) / r
+        mode = rng.random(n)[:, None]
+        nonu = rng.random(n)[:, None] < cfg.nonuniform_p
+        beta = rng.uniform(0.5, 2.0, n)[:, None]
+        grad = np.exp(beta * proj - beta)  # <= 1 inside the ball around the centre-ish
+        pitch = rng.uniform(0.1, 0.5, n)[:, None]
+        duty = rng.uniform(0.25, 0.7, n)[:, None]
+        stripe = (np.mod(proj / pitch, 1.0) < duty) / duty
+        factor = np.where(nonu & (mode < 0.5), grad * np.e**0.5, 1.0)
+        factor = np.where(nonu & (mode >= 0.5), stripe, factor)
+        keep = rng.random((n, n_cand)) < p_keep * factor
+        keep &= _inside(sheets, j, x, y, pad=1)
+        loc = np.stack([x, y, z], -1)
+        pts.append(_to_world(sheets, j, loc))
+        masks.append(keep)
+    return np.concatenate(pts, 1), np.concatenate(masks, 1)
+
+
+def _make_sheets(
+    family: str, n: int, rng: np.random.Generator, cfg: SyntheticConfig
+) -> tuple[list[_Sheets], np.ndarray]:
+    """Surfaces of one family, split by sheet kind; and the centre of each surface (n, 3)."""
+    r = cfg.r
+    eye = np.broadcast_to(np.eye(3), (n, 1, 3, 3)).copy()
+    zero = np.zeros((n, 1, 3))
+    nocut = np.zeros((n, 1, 5))
+    centre = np.zeros((n, 3))
+    out: list[tuple[np.ndarray, _Sheets]] = []
+    if family == "smooth":
+        prm = np.zeros((n, 1, 3))
+        prm[:, 0, :2] = rng.uniform(-30, 40, (n, 2))
+        flat = rng.random(n) < 0.1
+        prm[flat, 0, :2] = 0.0
+        out.append((np.arange(n), _Sheets(["quadric"], prm, eye, zero, 2 * r, nocut)))
+    elif family == "sharp":
+        which = rng.integers(0, len(SHARP_KINDS), n)
+        prm = np.zeros((n, 1, 3))
+        prm[:, 0, 0] = rng.uniform(0.2, 5.0, n)
+        prm[:, 0, 1] = rng.uniform(1e-4, 1.0, n)
+        for i, kind in enumerate(SHARP_KINDS):
+            idx = np.flatnonzero(which == i)
+            out.append((idx, _Sheets([kind], prm[idx], eye[idx], zero[idx], 2 * r, nocut[idx])))
+    elif family == "boundary":
+        prm = np.zeros((n, 1, 3))
+        prm[:, 0, :2] = rng.uniform(-20, 30, (n, 2))
+        prm[rng.random(n) < 0.3, 0, :2] = 0.0
+        cut = np.zeros((n, 1, 5))
+        ang = rng.random(n) * 2 * np.pi
+        off = rng.uniform(-0.7, 0.7, n) * r
+        line = rng.random(n) < 0.6
+        rc = rng.uniform(0.5, 2.0, n) * r
+        cdist = rc + off
+        cut[:, 0, 0] = np.where(line, 1, 2)
+        cut[:, 0, 1] = np.where(line, np.cos(ang), cdist * np.cos(ang))
+        cut[:, 0, 2] = np.where(line, np.sin(ang), cdist * np.sin(ang))
+        cut[:, 0, 3] = np.where(line, off, rc)
+        cut[:, 0, 4] = np.where(rng.random(n) < 0.5, 1.0, -1.0)
+        out.append((np.arange(n), _Sheets(["quadric"], prm, eye, zero, 2 * r, cut)))
+    elif family == "two_sheet":
+        prm = np.zeros((n, 2, 3))
+        prm[:, :, :2] = rng.uniform(-12, 12, (n, 2, 2))
+        prm[rng.random(n) < 0.4, :, :2] = 0.0
+        rot = np.broadcast_to(np.eye(3), (n, 2, 3, 3)).copy()
+        shift = np.zeros((n, 2, 3))
+        crossing = rng.random(n) < 0.4
+        gap = r * np.exp(rng.uniform(np.log(0.1), np.log(1.0), n))
+        theta = np.radians(rng.uniform(15, 90, n))
+        tilt = np.radians(rng.uniform(0, 8, n))  # parallel sheets: nearly
+        a = np.where(crossing, theta, tilt)
+        c, s = np.cos(a), np.sin(a)
+        rot[:, 1, 1, 1], rot[:, 1, 1, 2], rot[:, 1, 2, 1], rot[:, 1, 2, 2] = c, -s, s, c
+        shift[:, 1, 2] = np.where(crossing, rng.uniform(-0.3, 0.3, n) * r, gap)
+        centre[:, 2] = np.where(crossing, 0.0, gap / 2)
+        cut = np.zeros((n, 2, 5))
+        out.append((np.arange(n), _Sheets(["quadric", "quadric"], prm, rot, shift, 3 * r, cut)))
+    else:
+        raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES}")
+    return out, centre
+
+
+# ----------------------------------------------------------------------------- patches
+def _farthest_point_subsample(
+    pts: np.ndarray, valid: np.ndarray, k: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Indices (b, k) of a farthest-point subsample of the valid points of each row (>= k valid)."""
+    b, n, _ = pts.shape
+    idx = np.empty((b, k), dtype=np.int64)
+    first = np.argmax(valid * rng.random((b, n)), axis=1)
+    idx[:, 0] = first
+    d = np.where(valid, np.inf, -np.inf)
+    rows = np.arange(b)
+    last = pts[rows, first]
+    for i in range(1, k):
+        d = np.minimum(d, ((pts - last[:, None]) ** 2).sum(-1))
+        nxt = d.argmax(1)
+        idx[:, i] = nxt
+        last = pts[rows, nxt]
+    return idx
+
+
+def resample_patch(
+    points: np.ndarray,
+    valid: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    k: int = 128,
+    fps: np.ndarray | None = None,
+    centroid_pad: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resample each row's valid points to exactly ``k``, as the pipeline does.
+
+    More than ``k``: random subset, or farthest-point subsample (of a random
+    subset of ``4 k``) where ``fps``; fewer: the rest filled with the centroid of
+    the valid points where ``centroid_pad``, else with random duplicates.
+
+    Parameters
+    ----------
+    points : (b, n, 3) float
+    valid : (b, n) bool
+        At least one valid point per row.
+    fps, centroid_pad : (b,) bool, optional
+        Per-row choice (default: random subset, duplicate padding).
+
+    Returns
+    -------
+    patches : (b, k, 3) float
+    count : (b,) int
+        Valid points of each row before resampling.
+    """
+    b, n, _ = points.shape
+    count = valid.sum(1)
+    if np.any(count == 0):
+        raise ValueError("every row needs at least one valid point")
+    fps = np.zeros(b, bool) if fps is None else fps
+    centroid_pad = np.zeros(b, bool) if centroid_pad is None else centroid_pad
+    keys = np.where(valid, rng.random((b, n)), np.inf)
+    pre = min(n, 4 * k)
+    order = np.argsort(keys, axis=1)[:, :pre]  # random order, valid first
+    pts = np.take_along_axis(points, order[..., None], 1)
+    out = pts[:, :k].copy() if pre >= k else np.concatenate([pts, np.zeros((b, k - pre, 3))], 1)
+    rows = np.flatnonzero(fps & (count > k))
+    if rows.size:
+        pv = np.arange(pre)[None, :] < count[rows, None]
+        sel = _farthest_point_subsample(pts[rows], pv, k, rng)
+        out[rows] = np.take_along_axis(pts[rows], sel[..., None], 1)
+    short = count < k
+    if np.any(short):
+        slot = np.arange(k)[None, :]
+        cnt = np.minimum(count, pre)[:, None]
+        centre = np.where((np.arange(pre)[None, :] < cnt)[..., None], pts, 0).sum(1) / cnt  # (b, 3)
+        dup_idx = (rng.random((b, k)) * cnt).astype(np.int64)
+        dup = np.take_along_axis(pts, dup_idx[..., None], 1)
+        fill = np.where(centroid_pad[:, None, None], centre[:, None, :], dup)
+        out = np.where((slot >= cnt)[..., None], fill, out)
+    return out, count
+
+
+def generate(
+    n: int, *, seed: int = 0, config: SyntheticConfig | None = None, family: str | None = None
+) -> PatchSet:
+    """``n`` patches with exact UDFs, deterministic from ``seed``.
+
+    Parameters
+    ----------
+    n : int
+    seed : int
+    config : SyntheticConfig, optional
+    family : str, optional
+        Only this family (one of :data:`FAMILIES`); default: the config's mixture.
+    """
+    cfg = config or SyntheticConfig()
+    if family is not None and family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES}")
+    rng = np.random.default_rng(seed)
+    names = [family] if family else list(cfg.families)
+    weights = np.array([1.0] if family else [cfg.families[f] for f in names], float)
+    weights /= weights.sum()
+    parts: list[PatchSet] = []
+    have = 0
+    while have < n:
+        need = n - have
+        counts = rng.multinomial(max(64, int(need * 1.3)), weights)
+        for name, c in zip(names, counts, strict=True):
+            if c:
+                part = _generate_family(name, int(c), rng, cfg)
+                parts.append(part)
+                have += len(part)
+    out = PatchSet.concat(parts)
+    perm = rng.permutation(len(out))[:n]
+    return out.take(perm)
+
+
+def _generate_family(
+    name: str, n_patches: int, rng: np.random.Generator, cfg: SyntheticConfig
+) -> PatchSet:
+    """Up to ``n_patches`` patches of one family (fewer when queries see < min_points)."""
+    m = cfg.queries_per_surface
+    n_surf = max(1, -(-n_patches // m))
+    fam = FAMILIES.index(name)
+    parts = []
+    block = 128
+    for s0 in range(0, n_surf, block):
+        nb = min(block, n_surf - s0)
+        groups, centre = _make_sheets(name, nb, rng, cfg)
+        qs = _sample_queries(centre, rng, cfg, m)  # (nb, m, 3)
+        n_in = np.exp(rng.uniform(*np.log(cfg.n_in), nb))
+        sigma = np.where(
+            rng.random(nb) < cfg.noise_p, rng.uniform(cfg.noise_min, cfg.noise_max, nb), 0.0
+        )
+        for idx, sheets in groups:
+            if idx.size == 0:
+                continue
+            parts.append(_patches_for(sheets, qs[idx], n_in[idx], sigma[idx], fam, rng, cfg))
+    return PatchSet.concat(parts)
+
+
+def _sample_queries(
+    centre: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig, m: int
+) -> np.ndarray:
+    """Queries anywhere in the r-ball around each surface centre, denser near it."""
+    n = centre.shape[0]
+    d = rng.normal(size=(n, m, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    near = rng.random((n, m)) < 0.5
+    t = np.where(
+        near, np.minimum(np.abs(rng.normal(0, 0.3, (n, m))), 1.0), rng.random((n, m)) ** (1 / 3)
+    )
+    return centre[:, None, :] + d * (t * cfg.r)[..., None]
+
+
+def _patches_for(
+    sheets: _Sheets,
+    qs: np.ndarray,
+    n_in: np.ndarray,
+    sigma: np.ndarray,
+    fam: int,
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+) -> PatchSet:
+    n, m, _ = qs.shape
+    r, k = cfg.r, cfg.k
+    area_ratio = (sheets.radius / r) ** 2
+    n_cand = int(np.ceil(cfg.n_in[1] * area_ratio * 1.2))
+    pts, keep = _sample_points(sheets, rng, n_in, cfg, n_cand)
+    pts = pts + rng.normal(size=pts.shape) * (sigma * r)[:, None, None]
+    udf = surface_distance(sheets, qs, r)  # (n, m)
+    d2 = ((pts[:, None, :, :] - qs[:, :, None, :]) ** 2).sum(-1)  # (n, m, c)
+    inball = (d2 <= r * r) & keep[:, None, :]
+    cnt = inball.sum(-1)
+    ok = cnt >= cfg.min_points
+    si, qi = np.nonzero(ok)
+    if si.size == 0:
+        return _empty(k)
+    rows = len(si)
+    # gather up to a cap of in-ball points per row (random ones when more)
+    cap = min(pts.shape[1], 4 * k)
+    keys = np.where(inball[si, qi], rng.random((rows, pts.shape[1])), np.inf)
+    order = (
+        np.argpartition(keys, cap - 1, axis=1)[:, :cap]
+        if cap < pts.shape[1]
+        else np.argsort(keys, 1)
+    )
+    valid = np.take_along_axis(inball[si, qi], order, 1)
+    cand = pts[si[:, None], order]
+    fps = rng.random(rows) < cfg.fps_p
+    cpad = rng.random(rows) < cfg.centroid_pad_p
+    patch, _ = resample_patch(cand, valid, rng, k=k, fps=fps, centroid_pad=cpad)
+    q = qs[si, qi]
+    # outliers: uniform points in the query's ball replace a fraction of the slots
+    has_out = rng.random(rows) < cfg.outlier_p
+    frac = rng.uniform(0, cfg.outlier_max, rows) * has_out
+    repl = rng.random((rows, k)) < frac[:, None]
+    u = rng.normal(size=(rows, k, 3))
+    u *= (rng.random((rows, k, 1)) ** (1 / 3)) * r / np.linalg.norm(u, axis=-1, keepdims=True)
+    patch = np.where(repl[..., None], q[:, None, :] + u, patch)
+    rot = Rotation.random(rows, random_state=rng).as_matrix()  # uniform over SO(3)
+    q = np.einsum("bij,bj->bi", rot, q)
+    patch = np.einsum("bij,bkj->bki", rot, patch)
+    return PatchSet(
+        queries=q.astype(np.float32),
+        patches=patch.astype(np.float32),
+        udf=udf[si, qi].astype(np.float32),
+        family=np.full(rows, fam, np.int8),
+        noise=(sigma[si]).astype(np.float32),
+        n_neighbours=cnt[si, qi].astype(np.int32),
+    )
+
+
+def _empty(k: int) -> PatchSet:
+    return PatchSet(
+        np.zeros((0, 3), np.float32),
+        np.zeros((0, k, 3), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.int8),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.int32),
+    )
+
+
+def heldout_config(family: str) -> tuple[str, SyntheticConfig]:
+    """The fixed held-out set of a test family: the four clean families, and ``noisy``.
+
+    ``noisy`` = smooth and sharp surfaces with noise sigma in [0.05, 0.1] r; the
+    others are noise- and outlier-free so that each isolates its geometry.
+    """
+    clean = replace(SyntheticConfig(), noise_p=0.0, outlier_p=0.0)
+    if family == "noisy":
+        cfg = replace(
+            clean,
+            noise_p=1.0,
+            noise_min=0.05,
+            noise_max=0.1,
+            families={"smooth": 0.5, "sharp": 0.5},
+        )
+        return "", cfg
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES + ('noisy',)}")
+    return family, clean

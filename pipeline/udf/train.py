@@ -1,0 +1,245 @@
+"""Training loop of the local-patch UDF network on synthetic patches (``geola train``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .checkpoint import save_weights
+from .config import TrainConfig
+from .infer import resolve_device
+from .model import LocalUDFNet, count_params, flops_per_query, normalise_patches
+from .synthetic import PatchSet, SyntheticConfig, generate
+
+
+def random_rotations(n: int, generator: torch.Generator) -> torch.Tensor:
+    """(n, 3, 3) rotations uniform over SO(3) (normalised Gaussian quaternions)."""
+    q = torch.randn(n, 4, generator=generator)
+    q = q / q.norm(dim=1, keepdim=True)
+    w, x, y, z = q.unbind(1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=1,
+    ).reshape(n, 3, 3)
+
+
+def l1_loss(
+    model: LocalUDFNet, q: torch.Tensor, p: torch.Tensor, udf: torch.Tensor
+) -> torch.Tensor:
+    """Mean |pred - gt| in normalised patch units (the scale the network works in)."""
+    qn, pn, scale = normalise_patches(q, p)
+    return (model(qn, pn) - udf / scale).abs().mean()
+
+
+@torch.no_grad()
+def evaluate_mae(model: LocalUDFNet, data: PatchSet, *, r: float, chunk: int = 2048) -> float:
+    """Mean absolute error in units of ``r`` (world prediction vs exact UDF)."""
+    model.eval()
+    errs = []
+    for s in range(0, len(data), chunk):
+        q = torch.from_numpy(data.queries[s : s + chunk])
+        p = torch.from_numpy(data.patches[s : s + chunk])
+        qn, pn, scale = normalise_patches(q, p)
+        pred = model(qn, pn) * scale
+        errs.append((pred - torch.from_numpy(data.udf[s : s + chunk])).abs())
+    model.train()
+    return float(torch.cat(errs).mean()) / r
+
+
+class _Pool:
+    """Training patches, grown chunk by chunk so that training starts at once.
+
+    Each chunk is generated from its own seed, so a resumed run rebuilds the
+    same pool.
+    """
+
+    def __init__(self, cfg: TrainConfig, synth: SyntheticConfig) -> None:
+        self.cfg, self.synth = cfg, synth
+        self.parts: list[PatchSet] = []
+        self.size = 0
+
+    def grow(self) -> bool:
+        if self.size >= self.cfg.dataset_size:
+            return False
+        n = min(self.cfg.dataset_chunk, self.cfg.dataset_size - self.size)
+        part = generate(n, seed=self.cfg.seed * 100_003 + len(self.parts) + 1, config=self.synth)
+        self.parts.append(part)
+        self.size += len(part)
+        self._cat: tuple[torch.Tensor, ...] | None = None
+        return True
+
+    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if getattr(self, "_cat", None) is None:
+            d = PatchSet.concat(self.parts)
+            self._cat = (
+                torch.from_numpy(d.queries),
+                torch.from_numpy(d.patches),
+                torch.from_numpy(d.udf),
+            )
+        return self._cat  # type: ignore[return-value]
+
+
+def train(
+    config: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    synthetic: SyntheticConfig | None = None,
+    progress: Callable[[int, dict[str, float]], None] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train, writing ``config.json``, ``last.ckpt`` (+ ``step-*.ckpt``) and ``best.pt`` in ``out``.
+
+    Parameters
+    ----------
+    config : TrainConfig
+    out : path
+        Run folder; created.
+    resume : bool
+        Continue from ``out/last.ckpt`` (step, weights, optimiser) when it exists.
+    synthetic : SyntheticConfig, optional
+        Training distribution (default: all families, noise, outliers).
+    progress : callable(step, stats), optional
+        Called after each step.
+
+    Returns
+    -------
+    dict
+        ``step``, ``loss`` (last running mean), ``val_mae_r`` (best), ``seconds``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    synth = synthetic or SyntheticConfig()
+    torch.set_num_threads(max(1, config.threads))
+    device = resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    model = LocalUDFNet(config.model).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    step, best = 0, math.inf
+    last = out / "last.ckpt"
+    if resume and last.is_file():
+        ck = torch.load(last, map_location="cpu", weights_only=True)
+        model.load_state_dict(ck["weights"])
+        opt.load_state_dict(ck["optimiser"])
+        step, best = int(ck["step"]), float(ck.get("best", math.inf))
+        gen.manual_seed(config.seed + step)
+        log(f"resumed from {last} at step {step}")
+    (out / "config.json").write_text(
+        json.dumps({**config.to_dict(), "synthetic": _synth_dict(synth)}, indent=2) + "\n"
+    )
+    val = generate(config.val_size, seed=config.seed + 999_331, config=synth)
+    pool = _Pool(config, synth)
+    pool.grow()
+    # rebuild the pool to where a resumed run was (same seeds)
+    while resume and step and pool.size < min(config.dataset_size, _pool_target(config, step)):
+        pool.grow()
+    log(
+        f"model {config.name}: {count_params(model)} params, {flops_per_query(config.model) / 1e6:.2f} MFLOP/query, device {device}"
+    )
+    t0, running = time.time(), None
+    gen_every = max(
+        1, config.dataset_chunk // config.batch
+    )  # about one epoch of new data per chunk
+    model.train()
+    while step < config.steps:
+        if step % gen_every == 0 and pool.size < _pool_target(config, step):
+            pool.grow()
+        q_all, p_all, u_all = pool.tensors()
+        idx = torch.randint(0, len(u_all), (config.batch,), generator=gen)
+        rot = random_rotations(config.batch, gen)
+        q = torch.einsum("bij,bj->bi", rot, q_all[idx]).to(device)
+        p = torch.einsum("bij,bkj->bki", rot, p_all[idx]).to(device)
+        u = u_all[idx].to(device)
+        lr = _lr(config, step)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        loss = l1_loss(model, q, p, u)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        lv = loss.item()
+        running = lv if running is None else 0.98 * running + 0.02 * lv
+        stats = {"loss": running, "lr": lr, "pool": pool.size}
+        if step % config.val_every == 0 or step == config.steps:
+            mae = evaluate_mae(model, val, r=synth.r)
+            stats["val_mae_r"] = mae
+            if mae < best:
+                best = mae
+                save_weights(
+                    model,
+                    out / "best.pt",
+                    name=config.name,
+                    meta={
+                        "step": step,
+                        "val_mae_r": mae,
+                        "seconds": time.time() - t0,
+                        "patches_seen": step * config.batch,
+                        "pool": pool.size,
+                    },
+                )
+            log(
+                f"step {step}: loss {running:.4f} val MAE {mae:.4f} r (best {best:.4f}) pool {pool.size} "
+                f"{time.time() - t0:.0f}s"
+            )
+        if step % config.ckpt_every == 0 or step == config.steps:
+            ck = {
+                "step": step,
+                "weights": model.state_dict(),
+                "optimiser": opt.state_dict(),
+                "config": config.to_dict(),
+                "best": best,
+            }
+            torch.save(ck, out / "last.tmp")
+            (out / "last.tmp").replace(last)
+        if progress is not None:
+            progress(step, stats)
+    return {"step": step, "loss": running, "val_mae_r": best, "seconds": time.time() - t0}
+
+
+def _pool_target(cfg: TrainConfig, step: int) -> int:
+    """Pool size wanted at ``step``: grows one chunk per ``chunk / batch`` steps."""
+    gen_every = max(1, cfg.dataset_chunk // cfg.batch)
+    return min(cfg.dataset_size, (step // gen_every + 1) * cfg.dataset_chunk)
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    warm = min(200, cfg.steps // 10 + 1)
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    t = (step - warm) / max(1, cfg.steps - warm)
+    return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * min(1.0, t)))
+
+
+def _synth_dict(s: SyntheticConfig) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return asdict(s)
+
+
+def synthetic_from_dict(d: dict[str, Any] | None) -> SyntheticConfig:
+    """A :class:`SyntheticConfig` from the ``synthetic`` block of a config file."""
+    if not d:
+        return SyntheticConfig()
+    d = dict(d)
+    if "n_in" in d:
+        d["n_in"] = tuple(d["n_in"])
+    return replace(SyntheticConfig(), **d)
