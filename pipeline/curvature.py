@@ -1,0 +1,89 @@
+"""Surface variation sigma = l0 / (l0 + l1 + l2) from neighbourhood PCA, batched.
+
+sigma is 0 on a plane and grows with curvature (1/3 for an isotropic blob); it is
+the curvature proxy of Pauly et al. [1]_ used by the adaptive radius.
+
+References
+----------
+.. [1] M. Pauly, M. Gross, L. P. Kobbelt, "Efficient simplification of
+   point-sampled surfaces", IEEE Visualization 2002. doi:10.1109/VISSYM.2002.1183771
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .queries import Neighbours
+
+__all__ = ["surface_variation", "neighbourhood_variation"]
+
+_CHUNK = 32768
+
+
+def surface_variation(patches: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """sigma of each neighbourhood from the eigenvalues of its covariance.
+
+    Parameters
+    ----------
+    patches : (m, g, 3) float
+        Points of each neighbourhood (any values where ``mask`` is False).
+    mask : (m, g) bool, optional
+        Which points count; all when None.
+
+    Returns
+    -------
+    (m,) float64
+        l0 / (l0 + l1 + l2), eigenvalues ascending; 0 where a neighbourhood has
+        fewer than 3 points or no spread.
+    """
+    p = np.asarray(patches, dtype=np.float64)
+    if p.ndim != 3 or p.shape[2] != 3:
+        raise ValueError(f"patches must be (m, g, 3), got {p.shape}")
+    w = np.ones(p.shape[:2]) if mask is None else np.asarray(mask, dtype=np.float64)
+    if w.shape != p.shape[:2]:
+        raise ValueError(f"mask must be {p.shape[:2]}, got {w.shape}")
+    cnt = w.sum(axis=1)
+    safe = np.maximum(cnt, 1.0)
+    mean = np.einsum("mg,mgi->mi", w, p) / safe[:, None]
+    c = (p - mean[:, None, :]) * w[:, :, None]
+    cov = np.matmul(c.transpose(0, 2, 1), c) / safe[:, None, None]
+    lam = np.clip(np.linalg.eigvalsh(cov), 0.0, None)
+    tot = lam.sum(axis=1)
+    ok = (cnt >= 3) & (tot > 0)
+    return np.where(ok, lam[:, 0] / np.where(ok, tot, 1.0), 0.0)
+
+
+def neighbourhood_variation(
+    points: np.ndarray, neighbours: Neighbours, *, radius: float | np.ndarray
+) -> np.ndarray:
+    """sigma of each query's points within ``radius`` (chunked to bound memory).
+
+    Parameters
+    ----------
+    points : (p, 3) float64
+    neighbours : Neighbours
+        Sorted lists of m queries.
+    radius : float or (m,) float
+
+    Returns
+    -------
+    (m,) float64
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    pad = np.concatenate([pts, np.zeros((1, 3))])
+    m = len(neighbours)
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
+    out = np.zeros(m)
+    for s in range(0, m, _CHUNK):
+        sl = slice(s, min(s + _CHUNK, m))
+        cnt = (neighbours.dist[sl] <= r[sl, None]).sum(axis=1)
+        g = int(cnt.max(initial=0))
+        if g < 3:
+            continue
+        # the lists are sorted: the points within r are a prefix of at most g columns
+        idx = neighbours.index[sl, :g]
+        mask = np.arange(g)[None, :] < cnt[:, None]
+        # centre on the nearest point first: small numbers, no cancellation in the covariance
+        p = pad[idx] - pad[idx[:, :1]]
+        out[sl] = surface_variation(p, mask)
+    return out

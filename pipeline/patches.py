@@ -1,0 +1,129 @@
+"""Radius neighbourhoods -> fixed-size K-point patches (the resampling rule).
+
+Each query's patch is its points within r (at least ``min_points`` nearest, so a
+shrunk radius never leaves a query without support), resampled to exactly K:
+
+* more than K: a uniform **random** subset of K (seeded). Farthest-point sampling
+  spreads points more evenly but costs a K-step loop per query; the network
+  normalises each patch anyway, and random keeps patch time linear.
+* fewer than K where sigma is low: padded with copies of the patch centroid (LoSF's
+  inference rule); on a flat patch the centroid lies on the surface.
+* fewer than K where sigma is high: the existing points are duplicated cyclically;
+  on a curved or creased patch the centroid lies off the surface (inside the bend)
+  and would act as a fake point pulling the predicted distance down.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .queries import Neighbours
+
+__all__ = ["build_patches", "resample_columns"]
+
+
+def resample_columns(
+    counts: np.ndarray, *, k: int, duplicate: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which neighbour of each list fills each of the K patch slots.
+
+    Parameters
+    ----------
+    counts : (m,) int
+        Points in each query's (sorted) list that belong to its patch; >= 1.
+    k : int
+        Patch size K.
+    duplicate : (m,) bool
+        Pad by duplicating points (True) or with the centroid (False).
+    rng : numpy Generator
+        For the random subset of lists longer than K.
+
+    Returns
+    -------
+    columns : (m, k) int64
+        Column in the neighbour list for each slot (slots of centroid padding
+        hold column 0 and are flagged in ``centroid``).
+    centroid : (m, k) bool
+        Slots to fill with the patch centroid.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    if (counts < 1).any():
+        raise ValueError("every patch needs at least one point")
+    m = len(counts)
+    slot = np.arange(k, dtype=np.int64)[None, :]
+    c = counts[:, None]
+    cols = np.where(duplicate[:, None], slot % c, np.minimum(slot, c - 1))
+    centroid = (~duplicate[:, None]) & (slot >= c)
+    big = np.flatnonzero(counts > k)
+    if len(big):
+        g = int(counts[big].max())
+        keys = rng.random((len(big), g))
+        keys[np.arange(g)[None, :] >= counts[big, None]] = 2.0  # outside the patch
+        pick = np.sort(np.argpartition(keys, k - 1, axis=1)[:, :k], axis=1)
+        cols[big] = pick
+        centroid[big] = False
+    return cols, centroid if m else np.zeros((0, k), bool)
+
+
+def build_patches(
+    points: np.ndarray,
+    neighbours: Neighbours,
+    radius: np.ndarray | float,
+    *,
+    k: int = 128,
+    duplicate: np.ndarray | bool = False,
+    min_points: int = 6,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """K-point patches of queries from their sorted neighbour lists.
+
+    Parameters
+    ----------
+    points : (p, 3) float
+    neighbours : Neighbours
+        m sorted lists (from :func:`pipeline.queries.gather_neighbours`).
+    radius : float or (m,) float
+        Patch radius of each query.
+    k : int
+        Patch size K (the network's).
+    duplicate : bool or (m,) bool
+        Per query: pad by duplicating points instead of with the centroid.
+    min_points : int
+        A patch takes at least this many nearest points (when the list has them),
+        even beyond its radius.
+    rng : numpy Generator, optional
+        Default ``np.random.default_rng(0)`` (deterministic).
+
+    Returns
+    -------
+    patches : (m, k, 3) float32
+    counts : (m,) int64
+        Distinct points in each patch before resampling (0: empty list, and that
+        patch is all zeros; callers drop such queries).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    m = len(neighbours)
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
+    dup = np.broadcast_to(np.asarray(duplicate, dtype=bool), (m,))
+    avail = np.isfinite(neighbours.dist).sum(axis=1)
+    counts = np.maximum(neighbours.count_within(r), np.minimum(avail, min_points))
+    out = np.zeros((m, k, 3), dtype=np.float32)
+    ok = counts > 0
+    if not ok.any():
+        return out, counts
+    rows = np.flatnonzero(ok)
+    g = int(counts.max())  # the patch points are a prefix of the sorted lists
+    index = neighbours.index[:, :g]
+    cols, cen = resample_columns(counts[rows], k=k, duplicate=dup[rows], rng=rng)
+    pts = np.asarray(points, dtype=np.float32)
+    idx = index[rows[:, None], cols]
+    patch = pts[idx]
+    if cen.any():
+        # centroid of the patch's own points (columns < count), not of the padding
+        within = np.arange(g)[None, :] < counts[rows, None]
+        safe = np.where(within, index[rows], 0)
+        csum = np.einsum("mg,mgi->mi", within.astype(np.float32), pts[safe])
+        centre = csum / counts[rows, None].astype(np.float32)
+        patch = np.where(cen[:, :, None], centre[:, None, :], patch)
+    out[rows] = patch
+    return out, counts

@@ -1,0 +1,381 @@
+"""Query sites: the fine grid, near-surface selection, neighbour lists, refinement sites.
+
+Grid convention (exact for the fill's edge/face/cell structure)
+---------------------------------------------------------------
+A reconstruction at ``resolution = R`` (even, default 256) uses a *fine* grid of
+``n = R - 1`` sites per axis (255 at R = 256) over ``[-0.5 - m, 0.5 + m]^3`` with
+``m = 0.02 * 256 / R`` (LoSF's [-0.52, 0.52]^3 at 256), site ``(i, j, k)`` at
+``lo + (i, j, k) * h``, ``h = (hi - lo) / (n - 1)``. The *coarse* grid (R/2 = 128
+sites per axis) is the fine sites with all-even indices, so every other fine site
+is exactly an edge midpoint (one odd index), a face centre (two) or a cell centre
+(three) of the coarse lattice. Sites are named by their flat index
+``(i * n + j) * n + k`` (C order, axis order x, y, z), the layout of the UDF grid
+handed to the extractor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from itertools import product
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "Grid",
+    "Neighbours",
+    "near_surface_sites",
+    "near_surface_neighbours",
+    "gather_neighbours",
+    "refinement_sites",
+]
+
+#: Queries per cKDTree call: bounds the (chunk, k) result arrays (memory), not speed.
+_CHUNK = 32768
+#: Cap of the first kNN pass; lists that fill it are searched again with the full cap.
+_FIRST_K = 64
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The fine sampling grid of a reconstruction (see the module notes).
+
+    Attributes
+    ----------
+    n : int
+        Fine sites per axis (odd); the coarse grid has (n + 1) / 2.
+    lo, hi : float
+        The cube's corners (same on every axis), unit-cube units.
+    """
+
+    n: int
+    lo: float
+    hi: float
+
+    @classmethod
+    def for_resolution(cls, resolution: int = 256, *, margin: float | None = None) -> Grid:
+        """The grid of a nominal ``resolution`` (even, >= 8): n = resolution - 1.
+
+        ``margin`` defaults to 0.02 * 256 / resolution, i.e. the same number of
+        voxels (5) of room around the unit cube at every resolution.
+        """
+        if int(resolution) != resolution or resolution < 8 or resolution % 2:
+            raise ValueError(f"resolution must be an even integer >= 8, got {resolution!r}")
+        if margin is None:
+            margin = 0.02 * 256.0 / resolution
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        return cls(n=int(resolution) - 1, lo=-0.5 - margin, hi=0.5 + margin)
+
+    @property
+    def h(self) -> float:
+        """Fine-grid spacing."""
+        return (self.hi - self.lo) / (self.n - 1)
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """(2, 3) float64: the extractor's ``bounds`` (first and last site)."""
+        return np.array([[self.lo] * 3, [self.hi] * 3], dtype=np.float64)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.n, self.n, self.n)
+
+    def ijk(self, sites: np.ndarray) -> np.ndarray:
+        """(m,) flat ids -> (m, 3) int64 indices."""
+        return np.stack(np.unravel_index(np.asarray(sites, dtype=np.int64), self.shape), axis=1)
+
+    def flat(self, ijk: np.ndarray) -> np.ndarray:
+        """(m, 3) indices -> (m,) int64 flat ids (indices must be inside the grid)."""
+        ijk = np.asarray(ijk, dtype=np.int64)
+        return (ijk[:, 0] * self.n + ijk[:, 1]) * self.n + ijk[:, 2]
+
+    def xyz(self, sites: np.ndarray) -> np.ndarray:
+        """(m,) flat ids -> (m, 3) float64 positions."""
+        return self.lo + self.ijk(sites) * self.h
+
+
+@dataclass
+class Neighbours:
+    """Up to ``g`` nearest points of each query, sorted by distance.
+
+    Attributes
+    ----------
+    index : (m, g) int32
+        Point ids; ``n_points`` (one past the last) where there is none.
+    dist : (m, g) float32
+        Distances; ``inf`` where there is none.
+    truncated : (m,) bool
+        The list is full (``g`` = the gather cap), so points within the search
+        radius may have been left out.
+    """
+
+    index: np.ndarray
+    dist: np.ndarray
+    truncated: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def take(self, rows: np.ndarray) -> Neighbours:
+        """The lists of some queries (a boolean mask or row ids)."""
+        return Neighbours(self.index[rows], self.dist[rows], self.truncated[rows])
+
+    @staticmethod
+    def concat(parts: list[Neighbours], *, sentinel: int) -> Neighbours:
+        """Stack lists of different widths (padding with ``sentinel`` / inf)."""
+        if not parts:
+            return Neighbours(
+                np.full((0, 1), sentinel, np.int32),
+                np.full((0, 1), np.inf, np.float32),
+                np.zeros(0, bool),
+            )
+        g = max(p.index.shape[1] for p in parts)
+        pad = [(0, 0), (0, 0)]
+        idx = [
+            np.pad(p.index, [pad[0], (0, g - p.index.shape[1])], constant_values=sentinel)
+            for p in parts
+        ]
+        dst = [
+            np.pad(p.dist, [pad[0], (0, g - p.dist.shape[1])], constant_values=np.inf)
+            for p in parts
+        ]
+        return Neighbours(
+            np.concatenate(idx), np.concatenate(dst), np.concatenate([p.truncated for p in parts])
+        )
+
+    def trim(self) -> Neighbours:
+        """Drop the columns past the longest list (they hold no neighbour)."""
+        g = max(int(np.isfinite(self.dist).sum(axis=1).max(initial=0)), 1)
+        if g == self.index.shape[1]:
+            return self
+        return Neighbours(
+            np.ascontiguousarray(self.index[:, :g]),
+            np.ascontiguousarray(self.dist[:, :g]),
+            self.truncated,
+        )
+
+    def count_within(self, radius: np.ndarray | float) -> np.ndarray:
+        """(m,) int64: neighbours at distance <= radius (a prefix, the lists are sorted)."""
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (len(self),))
+        return (self.dist <= r[:, None]).sum(axis=1)
+
+
+def _candidate_sites(points: np.ndarray, grid: Grid, *, step: int, radius: float) -> np.ndarray:
+    """Lattice sites (indices multiple of ``step``) that *may* lie within ``radius``
+    of a point: a superset, by block hashing.
+
+    Blocks of ``b`` lattice steps with ``b * step * h >= radius``: a ball of that
+    radius around a point reaches only the 27 blocks around the point's block, so
+    the candidates are all lattice sites of the dilated set of occupied blocks.
+    """
+    spacing = step * grid.h
+    b = max(1, int(np.ceil(radius / spacing)))
+    m = (grid.n - 1) // step + 1  # lattice sites per axis
+    nb = -(-m // b)  # blocks per axis
+    blk = np.floor((points - grid.lo) / (b * spacing)).astype(np.int64)
+    blk = np.unique(np.clip(blk, -1, nb), axis=0)
+    offs = np.array(list(product((-1, 0, 1), repeat=3)), dtype=np.int64)
+    blk = (blk[:, None, :] + offs[None, :, :]).reshape(-1, 3)
+    blk = blk[((blk >= 0) & (blk < nb)).all(axis=1)]
+    key = np.unique((blk[:, 0] * nb + blk[:, 1]) * nb + blk[:, 2])
+    blk = np.stack(np.unravel_index(key, (nb, nb, nb)), axis=1)
+    inner = np.array(list(product(range(b), repeat=3)), dtype=np.int64)
+    lat = (blk[:, None, :] * b + inner[None, :, :]).reshape(-1, 3)
+    lat = lat[(lat < m).all(axis=1)]
+    return grid.flat(lat * step)
+
+
+def near_surface_neighbours(
+    points: np.ndarray,
+    tree: cKDTree,
+    grid: Grid,
+    *,
+    step: int,
+    radius: float,
+    gather_radius: float | None = None,
+    k: int = 256,
+    min_neighbours: int = 5,
+    chunk: int = _CHUNK,
+    workers: int = -1,
+) -> Iterator[tuple[np.ndarray, Neighbours]]:
+    """Near-surface sites of the ``step`` lattice with their neighbour lists, in chunks.
+
+    A site is near the surface when more than ``min_neighbours`` points lie within
+    ``radius`` (LoSF drops queries with 5 or fewer). Selection and gathering are
+    one kNN search per chunk of candidate sites (block-hashed, see
+    :func:`_candidate_sites`): far candidates find nothing and cost little, so no
+    separate counting pass is needed.
+
+    Parameters
+    ----------
+    points : (p, 3) float64
+        The unit-cube cloud ``tree`` was built on.
+    tree : cKDTree
+    grid : Grid
+    step : int
+        2 for the coarse (128^3) lattice, 1 for the fine (256^3) grid.
+    radius : float
+        Selection radius, unit-cube units.
+    gather_radius : float, optional
+        Radius of the returned lists (>= ``radius``; default ``radius``).
+    k : int
+        Gather cap per site.
+    min_neighbours : int
+        Keep sites with at least ``min_neighbours + 1`` points within ``radius``.
+    chunk : int
+        Candidate sites per tree query (bounds memory).
+
+    Yields
+    ------
+    sites : (s,) int64
+        Flat ids, increasing within and across chunks.
+    neighbours : Neighbours
+        Their sorted lists within ``gather_radius``.
+    """
+    if step not in (1, 2):
+        raise ValueError(f"step must be 1 (fine) or 2 (coarse), got {step}")
+    if radius <= 0:
+        raise ValueError(f"radius must be > 0, got {radius}")
+    gather_radius = radius if gather_radius is None else gather_radius
+    if gather_radius < radius:
+        raise ValueError(f"gather_radius {gather_radius} must be >= radius {radius}")
+    if len(points) <= min_neighbours:
+        return
+    cand = np.sort(_candidate_sites(points, grid, step=step, radius=radius))
+    k = max(int(k), min_neighbours + 1)
+    for start in range(0, len(cand), chunk):
+        sites = cand[start : start + chunk]
+        nb = gather_neighbours(tree, grid.xyz(sites), radius=gather_radius, k=k, workers=workers)
+        keep = nb.count_within(radius) > min_neighbours
+        if keep.any():
+            nb = nb.take(keep)
+            yield sites[keep], nb.trim()
+
+
+def near_surface_sites(
+    points: np.ndarray,
+    tree: cKDTree,
+    grid: Grid,
+    *,
+    step: int,
+    radius: float,
+    min_neighbours: int = 5,
+    workers: int = -1,
+) -> np.ndarray:
+    """Flat ids (sorted int64) of the near-surface sites of the ``step`` lattice.
+
+    See :func:`near_surface_neighbours`; this keeps only the sites.
+    """
+    parts = [
+        s
+        for s, _ in near_surface_neighbours(
+            points,
+            tree,
+            grid,
+            step=step,
+            radius=radius,
+            k=min_neighbours + 1,
+            min_neighbours=min_neighbours,
+            chunk=4 * _CHUNK,
+            workers=workers,
+        )
+    ]
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def gather_neighbours(
+    tree: cKDTree,
+    queries: np.ndarray,
+    *,
+    radius: float,
+    k: int = 256,
+    workers: int = -1,
+) -> Neighbours:
+    """The ``k`` nearest points within ``radius`` of each query, sorted.
+
+    One kNN query with an upper bound is as fast as a ball query on scipy and
+    returns fixed-size arrays (no Python lists). It runs first with a small cap
+    (64) and again with ``k`` only for the lists that came back full, so the
+    (m, k) result arrays stay small on ordinary densities; columns past the
+    largest count are trimmed.
+
+    Parameters
+    ----------
+    tree : cKDTree
+    queries : (m, 3) float
+    radius : float
+    k : int
+        The gather cap (the patch size K is subsampled from these).
+
+    Returns
+    -------
+    Neighbours
+    """
+    queries = np.asarray(queries, dtype=np.float64)
+    m = len(queries)
+    k = int(min(k, max(tree.n, 1)))
+    first = min(k, _FIRST_K)
+    ub = radius * (1 + 1e-6)
+    index = np.full((m, first), tree.n, dtype=np.int32)
+    dist = np.full((m, first), np.inf, dtype=np.float32)
+    for start in range(0, m, _CHUNK):
+        sl = slice(start, min(start + _CHUNK, m))
+        d, i = tree.query(queries[sl], k=first, distance_upper_bound=ub, workers=workers)
+        dist[sl] = np.asarray(d).reshape(-1, first)
+        index[sl] = np.asarray(i).reshape(-1, first)
+    full = np.flatnonzero(np.isfinite(dist[:, first - 1])) if k > first else np.zeros(0, int)
+    if len(full):
+        d, i = tree.query(queries[full], k=k, distance_upper_bound=ub, workers=workers)
+        g = int(np.isfinite(d).sum(axis=1).max())
+        dist = np.pad(dist, ((0, 0), (0, g - first)), constant_values=np.inf)
+        index = np.pad(index, ((0, 0), (0, g - first)), constant_values=tree.n)
+        dist[full] = d[:, :g]
+        index[full] = i[:, :g]
+    counts = np.isfinite(dist).sum(axis=1)
+    return Neighbours(index, dist, counts >= k).trim()
+
+
+def refinement_sites(
+    grid: Grid, parents: np.ndarray, *, priority: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The fine sites of the 3x3x3 blocks around coarse sites, without duplicates.
+
+    Parameters
+    ----------
+    grid : Grid
+    parents : (p,) int64
+        Flat ids of coarse sites (all indices even).
+    priority : (p,) float, optional
+        Where blocks overlap, a site is given to the parent with the highest
+        priority (the largest curvature, so it gets the smallest radius); ties
+        and ``None`` go to the first parent.
+
+    Returns
+    -------
+    sites : (s,) int64
+        Sorted flat ids of the new sites (the parents themselves excluded; the
+        26 others of a block all have an odd index, so none is a coarse site).
+    parent : (s,) int64
+        For each site, the row in ``parents`` it belongs to.
+    """
+    parents = np.asarray(parents, dtype=np.int64)
+    if len(parents) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pijk = grid.ijk(parents)
+    if (pijk % 2).any():
+        raise ValueError("refinement parents must be coarse sites (all indices even)")
+    offs = np.array([o for o in product((-1, 0, 1), repeat=3) if any(o)], dtype=np.int64)
+    cijk = (pijk[:, None, :] + offs[None, :, :]).reshape(-1, 3)
+    owner = np.repeat(np.arange(len(parents)), len(offs))
+    inside = ((cijk >= 0) & (cijk < grid.n)).all(axis=1)
+    cijk, owner = cijk[inside], owner[inside]
+    flat = grid.flat(cijk)
+    pri = np.zeros(len(parents)) if priority is None else np.asarray(priority, dtype=np.float64)
+    # sort by site, then by descending priority, then by parent order: first of each wins
+    order = np.lexsort((owner, -pri[owner], flat))
+    flat, owner = flat[order], owner[order]
+    first = np.ones(len(flat), dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    return flat[first], owner[first]
