@@ -1,0 +1,55 @@
+"""Surface variation: 0 on a plane, the analytic value on a sphere cap."""
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.curvature import neighbourhood_variation, surface_variation
+from pipeline.queries import gather_neighbours
+
+
+def test_plane_is_zero():
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (2000, 2)), np.zeros(2000)]
+    rot, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    pts = pts @ rot.T + [0.3, -0.2, 0.1]
+    tree = cKDTree(pts)
+    nb = gather_neighbours(tree, pts[:100], radius=0.2, k=256)
+    sigma = neighbourhood_variation(pts, nb, radius=0.2)
+    np.testing.assert_allclose(sigma, 0.0, atol=1e-12)
+
+
+def _cap_sigma(R: float, r: float) -> float:
+    """sigma of uniform area samples on a sphere (radius R) within distance r of a
+    point on it: cos(theta) is uniform on [c0, 1] with c0 = 1 - r^2 / (2 R^2)."""
+    c0 = 1 - r**2 / (2 * R**2)
+    eu2 = (1 - c0**3) / (3 * (1 - c0))
+    lam_t = R**2 * (1 - eu2) / 2  # x and y
+    lam_n = R**2 * (1 - c0) ** 2 / 12  # z
+    return lam_n / (lam_n + 2 * lam_t)
+
+
+def test_sphere_cap_matches_analytic():
+    rng = np.random.default_rng(1)
+    R, r = 0.4, 0.12
+    pts = rng.normal(size=(400_000, 3))
+    pts = R * pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    q = np.array([[0, 0, R], [R, 0, 0], [0, -R, 0]])
+    idx = cKDTree(pts).query_ball_point(q, r)
+    sig = [surface_variation(pts[i][None])[0] for i in idx]
+    np.testing.assert_allclose(sig, _cap_sigma(R, r), rtol=0.05)
+    nb = gather_neighbours(cKDTree(pts), q, radius=r, k=20000)
+    np.testing.assert_allclose(neighbourhood_variation(pts, nb, radius=r), sig, rtol=1e-6)
+    assert 0.002 < _cap_sigma(R, r) < 0.05  # a non-trivial value
+
+
+def test_masked_points_are_ignored_and_degenerate_is_zero():
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(1, 50, 3))
+    junk = p.copy()
+    junk[0, 40:] = 1e3
+    mask = np.arange(50)[None] < 40
+    np.testing.assert_allclose(surface_variation(junk, mask), surface_variation(p[:, :40]))
+    assert surface_variation(np.zeros((1, 5, 3)))[0] == 0.0
+    assert surface_variation(p[:, :2])[0] == 0.0
+    iso = np.concatenate([np.eye(3), -np.eye(3)])[None]
+    np.testing.assert_allclose(surface_variation(iso), 1 / 3)
