@@ -1,7 +1,9 @@
 """Tile layout of a large scan: voxel size -> tile cores, overlaps and grid boxes.
 
-One tile is one reconstruction grid of ``resolution`` sites per axis at the
-target voxel size. The grids of all tiles lie on one global lattice (origin
+One tile is one reconstruction grid at the target voxel size, with the
+pipeline's convention (:mod:`pipeline.queries`): ``resolution`` R gives R - 1
+sites per axis, i.e. R - 2 voxels, over the unit cube plus a margin of
+0.02 * 256 / R on each side. The grids of all tiles lie on one global lattice (origin
 ``origin``, step ``voxel``), so two tiles sample the same sites where they
 overlap and their meshes agree there; the merge then only has to weld.
 
@@ -9,7 +11,7 @@ Layout along each axis (``c`` core voxels, ``o`` overlap voxels)::
 
     grid of tile i:   [origin + (i c - o) h,  origin + ((i + 1) c + o) h]
     core of tile i:   [origin + i c h,        origin + (i + 1) c h)
-    resolution - 1 = c + 2 o
+    resolution - 2 = c + 2 o
 
 A point belongs to every tile whose grid box holds it (half-open, like the
 cores), so each site near a core face sees all of its patch neighbours.
@@ -23,9 +25,6 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-# The pipeline normalises a grid box to [-0.52, 0.52]^3 (METHOD-NOTES, LoSF
-# inference): the grid spans 1.04 normalised units.
-GRID_EXTENT_NORMALISED = 1.04
 # Largest adaptive patch radius as a multiple of r0 (the r(sigma) schedule).
 MAX_RADIUS_FACTOR = 1.35
 DEFAULT_R0 = 0.018
@@ -59,7 +58,7 @@ class TilingPlan:
     voxel : float
         Site spacing in input units (metres for LiDAR).
     resolution : int
-        Sites per axis of one tile's grid.
+        The pipeline's ``resolution`` (R - 1 sites, R - 2 voxels per axis).
     overlap_voxels : int
         Overlap on each side of a core, in voxels.
     offset : (3,) float64
@@ -76,8 +75,8 @@ class TilingPlan:
 
     @property
     def core_voxels(self) -> int:
-        """Core edge length in voxels (``resolution - 1 - 2 overlap``)."""
-        return self.resolution - 1 - 2 * self.overlap_voxels
+        """Core edge length in voxels (``resolution - 2 - 2 overlap``)."""
+        return self.resolution - 2 - 2 * self.overlap_voxels
 
     @property
     def core_size(self) -> float:
@@ -193,13 +192,24 @@ def overlap_voxels_for(
 ) -> int:
     """Overlap (voxels per side) so that every site of a core sees all of its
     patch neighbours: twice the largest patch radius, converted from the
-    pipeline's normalised units (grid = 1.04) to voxels, plus a margin for the
+    pipeline's unit-cube units to voxels, plus a margin for the
     extraction's own boundary effects (the cover and cut near the grid edge).
     """
-    if resolution < 8:
-        raise ValueError(f"resolution must be >= 8, got {resolution}")
-    voxels_per_unit = (resolution - 1) / GRID_EXTENT_NORMALISED
-    return int(math.ceil(2.0 * radius_factor * r0 * voxels_per_unit)) + int(margin_voxels)
+    if resolution < 8 or resolution % 2:
+        raise ValueError(f"resolution must be an even integer >= 8, got {resolution}")
+    # r0 is stated at resolution 256 and scaled by 256 / R (pipeline.reconstruct)
+    radius = radius_factor * r0 * 256.0 / resolution
+    return int(math.ceil(2.0 * radius / grid_voxel_normalised(resolution))) + int(margin_voxels)
+
+
+def grid_margin_normalised(resolution: int) -> float:
+    """Margin of the pipeline's grid around the unit cube (:meth:`Grid.for_resolution`)."""
+    return 0.02 * 256.0 / resolution
+
+
+def grid_voxel_normalised(resolution: int) -> float:
+    """Site spacing of the pipeline's grid in unit-cube units."""
+    return (1.0 + 2.0 * grid_margin_normalised(resolution)) / (resolution - 2)
 
 
 def plan_tiles(
@@ -219,7 +229,7 @@ def plan_tiles(
     voxel : float
         Target site spacing in input units (e.g. 0.01 for 1 cm).
     resolution : int
-        Grid sites per axis per tile (the pipeline's ``resolution``).
+        The pipeline's ``resolution`` (even; R - 1 sites per axis per tile).
     overlap_voxels : int, optional
         Overlap per side; default from :func:`overlap_voxels_for`.
     r0 : float
@@ -237,7 +247,9 @@ def plan_tiles(
     if not (voxel > 0 and math.isfinite(voxel)):
         raise ValueError(f"voxel must be a positive number, got {voxel!r}")
     ov = overlap_voxels_for(resolution, r0=r0) if overlap_voxels is None else int(overlap_voxels)
-    core_vox = resolution - 1 - 2 * ov
+    if resolution < 8 or resolution % 2:
+        raise ValueError(f"resolution must be an even integer >= 8, got {resolution}")
+    core_vox = resolution - 2 - 2 * ov
     if ov < 0 or core_vox <= 2 * ov:
         raise ValueError(
             f"overlap of {ov} voxels leaves a core of {core_vox} voxels at resolution "

@@ -49,7 +49,12 @@ def test_npy_points_go_to_every_overlapping_tile(tmp_path):
     pts = _cloud()
     np.save(tmp_path / "scan.npy", pts)
     m = tile_scan(
-        tmp_path / "scan.npy", tmp_path / "tiles", voxel=0.02, resolution=64, chunk_size=3_001
+        tmp_path / "scan.npy",
+        tmp_path / "tiles",
+        voxel=0.02,
+        resolution=64,
+        overlap_voxels=8,
+        chunk_size=3_001,
     )
     assert m.plan.shape[0] >= 2 and m.plan.shape[1] >= 2  # borders really are crossed
     _check(pts, m)
@@ -60,7 +65,7 @@ def test_npy_points_go_to_every_overlapping_tile(tmp_path):
 def test_membership_counts_match_overlap_geometry():
     """A point at distance d < overlap from one core face is in exactly 2 tiles,
     near an edge 4, near a corner 8; deep inside a core 1."""
-    plan = plan_tiles(np.array([[0, 0, 0], [10, 10, 10.0]]), voxel=0.1, resolution=64)
+    plan = plan_tiles(np.array([[0, 0, 0], [10, 10, 10.0]]), voxel=0.1, resolution=96)
     c, o = plan.core_size, plan.overlap
     probes = np.array(
         [
@@ -91,7 +96,12 @@ def test_las_and_laz_stream_in_chunks(tmp_path):
         las.write(path)
         stored = np.stack([laspy.read(path).x, laspy.read(path).y, laspy.read(path).z], axis=1)
         m = tile_scan(
-            path, tmp_path / f"tiles{suffix}", voxel=0.03, resolution=48, chunk_size=1_000
+            path,
+            tmp_path / f"tiles{suffix}",
+            voxel=0.03,
+            resolution=48,
+            overlap_voxels=6,
+            chunk_size=1_000,
         )
         assert m.format == suffix[1:] and m.n_read == len(pts) and m.streamed
         _check(stored, m)
@@ -110,7 +120,9 @@ def test_binary_ply_is_memory_mapped(tmp_path):
     path.write_bytes(header + rec.tobytes())
     src = open_scan(path)
     assert src.streamed and src.n_points == len(pts)
-    m = tile_scan(src, tmp_path / "tiles", voxel=0.03, resolution=48, chunk_size=777)
+    m = tile_scan(
+        src, tmp_path / "tiles", voxel=0.03, resolution=48, overlap_voxels=6, chunk_size=777
+    )
     _check(pts, m)
 
 
@@ -124,6 +136,7 @@ def test_small_buffer_and_nonfinite_rows(tmp_path):
         tmp_path / "tiles",
         voxel=0.03,
         resolution=48,
+        overlap_voxels=6,
         chunk_size=500,
         buffer_bytes=10_000,
     )
@@ -143,28 +156,31 @@ def test_voxel_from_spacing(tmp_path):
     g = np.stack(np.meshgrid(np.arange(300), np.arange(300), indexing="ij"), -1).reshape(-1, 2)
     pts = np.column_stack([g * 0.01, np.zeros(len(g))])
     np.save(tmp_path / "plane.npy", pts)
-    m = tile_scan(tmp_path / "plane.npy", tmp_path / "tiles", resolution=64)
+    m = tile_scan(tmp_path / "plane.npy", tmp_path / "tiles", resolution=96)
     assert m.plan.voxel == pytest.approx(0.015, rel=1e-6)
 
 
 def test_overlap_covers_twice_the_largest_patch_radius():
-    # at 256 sites the grid spans 1.04 normalised units = 255 voxels
+    # at resolution 256 the pipeline's grid spans 1.04 unit-cube units = 254 voxels
     ov = overlap_voxels_for(256, r0=0.018, margin_voxels=0)
-    assert ov * 1.04 / 255 >= 2 * 1.35 * 0.018
-    assert (ov - 1) * 1.04 / 255 < 2 * 1.35 * 0.018
+    assert ov * 1.04 / 254 >= 2 * 1.35 * 0.018
+    assert (ov - 1) * 1.04 / 254 < 2 * 1.35 * 0.018
+    assert overlap_voxels_for(256) == ov + 4 == 16
+    # r0 scales as 256 / R: the same number of voxels at every resolution
+    assert abs(overlap_voxels_for(64, margin_voxels=0) - ov) <= 1
 
 
 def test_invalid_input(tmp_path):
     with pytest.raises(ValueError, match="voxel"):
         plan_tiles(np.zeros((2, 3)), voxel=0.0)
     with pytest.raises(ValueError, match="core"):
-        plan_tiles(np.zeros((2, 3)), voxel=0.1, resolution=16, overlap_voxels=6)
+        plan_tiles(np.zeros((2, 3)), voxel=0.1, resolution=16, overlap_voxels=5)
     with pytest.raises(ScanSourceError, match="no such file"):
         open_scan(tmp_path / "missing.laz")
     np.save(tmp_path / "flat.npy", np.zeros(10))
     with pytest.raises(ScanSourceError, match=r"\(n, >=3\)"):
         open_scan(tmp_path / "flat.npy")
     np.save(tmp_path / "ok.npy", _cloud(100))
-    tile_scan(tmp_path / "ok.npy", tmp_path / "t", voxel=0.1, resolution=32)
+    tile_scan(tmp_path / "ok.npy", tmp_path / "t", voxel=0.1, resolution=32, overlap_voxels=4)
     with pytest.raises(FileExistsError):
-        tile_scan(tmp_path / "ok.npy", tmp_path / "t", voxel=0.1, resolution=32)
+        tile_scan(tmp_path / "ok.npy", tmp_path / "t", voxel=0.1, resolution=32, overlap_voxels=4)
