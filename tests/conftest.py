@@ -178,3 +178,17 @@ def other_client(api_url, api_keys):
 
     with httpx.Client(base_url=api_url, headers={"X-API-Key": api_keys["beta"]}, timeout=60) as c:
         yield c
+
+
+@pytest.fixture(scope="session")
+def service_storage(service_env):
+    """The S3 bucket the API and worker use, for tests that inspect objects directly."""
+    from service.storage import S3Storage
+
+    return S3Storage(
+        bucket=service_env["GEOLA_S3_BUCKET"],
+        endpoint_url=service_env["GEOLA_S3_ENDPOINT_URL"],
+        access_key=service_env["GEOLA_S3_ACCESS_KEY"],
+        secret_key=service_env["GEOLA_S3_SECRET_KEY"],
+        create_bucket=True,
+    )
