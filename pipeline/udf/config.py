@@ -52,6 +52,7 @@ class TrainConfig:
     seed: int = 0
     dataset_size: int = 200_000  # patches generated once, then re-rotated every epoch
     dataset_chunk: int = 4096  # generation block (memory bound)
+    steps_per_chunk: int = 16  # a new chunk every this many steps until dataset_size
     val_size: int = 2048
     val_every: int = 500
     ckpt_every: int = 500

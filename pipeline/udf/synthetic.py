@@ -16,7 +16,7 @@ height-field *sheets* ``z = f(x, y)`` in their own frames, cut to a domain:
 
 The ground truth is the distance to the *clean* surface (noise and outliers are
 applied to the points only), found per sheet by a coarse grid over the domain
-(spacing r/16) and 10 levels of 3 x 3 local refinement in the parameter plane
+(spacing r/16) and 10 levels (two moves each) of 3 x 3 local refinement in the parameter plane
 (final step r/16384). It only ever accepts improvements, so it never
 under-estimates the distance, and it matches closed forms (plane, cone,
 half-plane, parallel planes) to < 1e-4 r (``tests/pipeline/udf/test_synthetic.py``),
@@ -48,7 +48,7 @@ class SyntheticConfig:
     families: dict[str, float] = field(
         default_factory=lambda: {"smooth": 0.3, "sharp": 0.3, "boundary": 0.2, "two_sheet": 0.2}
     )
-    n_in: tuple[float, float] = (12.0, 1000.0)  # log-uniform target points in the r-ball
+    n_in: tuple[float, float] = (12.0, 800.0)  # log-uniform target points in the r-ball
     noise_p: float = 0.5  # fraction of surfaces with Gaussian noise
     noise_max: float = 0.1  # sigma ~ U(0, noise_max) r
     noise_min: float = 0.0
@@ -191,8 +191,9 @@ def surface_distance(sheets: _Sheets, queries: np.ndarray, r: float) -> np.ndarr
         uv = grid[arg]  # (n, m, 2)
         step = _COARSE_STEP * r
         prm4 = sheets.params[:, j][:, None, None, :]
-        for _ in range(_LEVELS):
-            step *= 0.5
+        for level in range(2 * _LEVELS):
+            if level % 2 == 0:  # two moves per step size: narrow valleys need them
+                step *= 0.5
             cand = uv[:, :, None, :] + step * offs  # (n, m, 9, 2)
             cz = _height(kind, prm4, cand[..., 0], cand[..., 1])
             cok = _inside(sheets, j, cand[..., 0], cand[..., 1], pad=2)

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from .checkpoint import save_weights
@@ -66,34 +67,42 @@ def evaluate_mae(model: LocalUDFNet, data: PatchSet, *, r: float, chunk: int = 2
 class _Pool:
     """Training patches, grown chunk by chunk so that training starts at once.
 
-    Each chunk is generated from its own seed, so a resumed run rebuilds the
-    same pool.
+    Each chunk comes from its own seed and is cached as ``out/pool/chunk-NNNNN.npz``,
+    so a resumed run reloads (or rebuilds) the same pool. Storage is preallocated
+    to ``dataset_size`` so growing never copies the pool.
     """
 
-    def __init__(self, cfg: TrainConfig, synth: SyntheticConfig) -> None:
-        self.cfg, self.synth = cfg, synth
-        self.parts: list[PatchSet] = []
+    def __init__(self, cfg: TrainConfig, synth: SyntheticConfig, cache: Path | None) -> None:
+        self.cfg, self.synth, self.cache = cfg, synth, cache
+        n, k = cfg.dataset_size, cfg.model.k
+        self.q = torch.empty(n, 3)
+        self.p = torch.empty(n, k, 3)
+        self.u = torch.empty(n)
         self.size = 0
+        self.chunks = 0
 
     def grow(self) -> bool:
         if self.size >= self.cfg.dataset_size:
             return False
         n = min(self.cfg.dataset_chunk, self.cfg.dataset_size - self.size)
-        part = generate(n, seed=self.cfg.seed * 100_003 + len(self.parts) + 1, config=self.synth)
-        self.parts.append(part)
-        self.size += len(part)
-        self._cat: tuple[torch.Tensor, ...] | None = None
+        path = self.cache / f"chunk-{self.chunks:05d}.npz" if self.cache else None
+        if path is not None and path.is_file():
+            z = np.load(path)
+            q, p, u = z["queries"], z["patches"], z["udf"]
+        else:
+            part = generate(n, seed=self.cfg.seed * 100_003 + self.chunks + 1, config=self.synth)
+            q, p, u = part.queries, part.patches, part.udf
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                np.savez(path.with_suffix(".tmp.npz"), queries=q, patches=p, udf=u)
+                path.with_suffix(".tmp.npz").replace(path)
+        s, e = self.size, self.size + len(u)
+        self.q[s:e], self.p[s:e], self.u[s:e] = (torch.from_numpy(a) for a in (q, p, u))
+        self.size, self.chunks = e, self.chunks + 1
         return True
 
     def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        if getattr(self, "_cat", None) is None:
-            d = PatchSet.concat(self.parts)
-            self._cat = (
-                torch.from_numpy(d.queries),
-                torch.from_numpy(d.patches),
-                torch.from_numpy(d.udf),
-            )
-        return self._cat  # type: ignore[return-value]
+        return self.q[: self.size], self.p[: self.size], self.u[: self.size]
 
 
 def train(
@@ -146,7 +155,7 @@ def train(
         json.dumps({**config.to_dict(), "synthetic": _synth_dict(synth)}, indent=2) + "\n"
     )
     val = generate(config.val_size, seed=config.seed + 999_331, config=synth)
-    pool = _Pool(config, synth)
+    pool = _Pool(config, synth, out / "pool")
     pool.grow()
     # rebuild the pool to where a resumed run was (same seeds)
     while resume and step and pool.size < min(config.dataset_size, _pool_target(config, step)):
@@ -217,7 +226,7 @@ def train(
 
 def _pool_target(cfg: TrainConfig, step: int) -> int:
     """Pool size wanted at ``step``: grows one chunk per ``chunk / batch`` steps."""
-    gen_every = max(1, cfg.dataset_chunk // cfg.batch)
+    gen_every = cfg.steps_per_chunk
     return min(cfg.dataset_size, (step // gen_every + 1) * cfg.dataset_chunk)
 
 
