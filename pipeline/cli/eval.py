@@ -1,0 +1,101 @@
+"""``geola eval``: run the evaluation suite (ours and peers) and write tables and plots."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+from pathlib import Path
+
+
+def _shared_data() -> Path:
+    for c in (os.environ.get("GEOLA_SHARED", ""), "../shared", "/work/shared"):
+        if c and (Path(c) / "data" / "meshes").is_dir():
+            return Path(c) / "data"
+    raise SystemExit("geola eval: shared data not found; set GEOLA_SHARED or pass --meshes")
+
+
+def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
+    """Add the ``eval`` sub-command."""
+    from pipeline.evaluation.shapes import METHODS, SUITES
+    from pipeline.metrics import VARIANTS
+
+    p = subparsers.add_parser("eval", help=summary, description=summary)
+    p.add_argument("--suite", choices=sorted(SUITES), default="dev", help="named suite")
+    p.add_argument("--quick", action="store_true", help="same as --suite quick (CI-sized)")
+    p.add_argument("--methods", nargs="+", choices=METHODS, help="subset of methods")
+    p.add_argument("--variants", nargs="+", choices=VARIANTS, help="subset of input variants")
+    p.add_argument("--shapes", nargs="+", help="GT mesh stems (default: the suite's)")
+    p.add_argument("--resolution", type=int, help="ours' grid resolution (default: the suite's)")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--out", type=Path, help="output folder (default results/<suite>)")
+    p.add_argument("--meshes", type=Path, help="GT mesh folder (default shared data/meshes)")
+    p.add_argument("--scans", type=Path, help="real scan folder (default shared data/scans)")
+    p.add_argument("--no-scans", action="store_true", help="skip the real scans")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rebuild tables/plots/summary from <out>/records.json without rerunning",
+    )
+    p.set_defaults(func=_run)
+    return p
+
+
+def _command_line(args: argparse.Namespace, suite: str) -> str:
+    """The command as typed (for the report), or a reconstruction of it when called in-process."""
+    if sys.argv[1:2] == ["eval"]:
+        return "geola eval " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    parts = [f"--suite {suite}"]
+    for name in ("methods", "variants", "shapes"):
+        if getattr(args, name):
+            parts.append(f"--{name} " + " ".join(getattr(args, name)))
+    if args.resolution:
+        parts.append(f"--resolution {args.resolution}")
+    return "geola eval " + " ".join(parts)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pipeline.evaluation.suite import SuiteConfig, load_records, run_suite, write_report
+
+    suite = "quick" if args.quick else args.suite
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    data = None if (args.meshes and (args.scans or args.no_scans)) else _shared_data()
+    meshes = args.meshes or data / "meshes"
+    scans = None if args.no_scans else (args.scans or data / "scans")
+    out = args.out or Path("results") / suite
+    cfg = SuiteConfig.named(
+        suite,
+        meshes_dir=meshes,
+        scans_dir=scans,
+        out=out,
+        shapes=args.shapes,
+        variants=args.variants,
+        methods=args.methods,
+        resolution=args.resolution,
+        device=args.device,
+        scans=False if args.no_scans else None,
+        command=_command_line(args, suite),
+    )
+    try:
+        cfg.validate()
+        if args.report_only:
+            rec = load_records(out / "records.json")
+            write_report(
+                cfg,
+                rec["records"],
+                rec["floors"],
+                rec.get("scans", []),
+                runtime=rec.get("meta", {}).get("runtime_s", rec.get("elapsed_s", 0.0)),
+            )
+        else:
+            run_suite(cfg, log=lambda s: print(s, flush=True))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"geola eval: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}/summary.md")
+    return 0

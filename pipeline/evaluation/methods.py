@@ -1,0 +1,89 @@
+"""One call per method under evaluation: ours (adaptive, baseline) and the peers, timed."""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_MODEL_KEYS = ("name", "sha256", "params", "trained", "weights")
+
+
+@dataclass
+class MethodRun:
+    """What one method returned on one input, or why it failed.
+
+    ``timings`` holds seconds per stage (ours: read, patch, udf, extract, total;
+    peers: normals, surface, total); ``counts`` ours' UDF evaluation counts.
+    """
+
+    method: str
+    vertices: np.ndarray | None
+    faces: np.ndarray | None
+    timings: dict[str, float] = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+    error: str | None = None
+
+
+def run_ours(
+    points: np.ndarray, *, mode: str, resolution: int, device: str = "auto", **options
+) -> MethodRun:
+    """Reconstruct with ``pipeline.reconstruct`` (mode "adaptive" or "baseline")."""
+    from pipeline.io import PointCloud
+    from pipeline.reconstruct import ReconstructOptions, reconstruct
+
+    cloud = PointCloud.from_array(points, source="eval-input")
+    opts = ReconstructOptions(mode=mode, resolution=resolution, device=device, **options)
+    t0 = time.perf_counter()
+    res = reconstruct(cloud, opts)
+    wall = time.perf_counter() - t0
+    report = res.report or {}
+    timings = {k: float(v) for k, v in (report.get("timings") or {}).items()}
+    timings.setdefault("total", wall)
+    timings["wall"] = wall
+    return MethodRun(
+        f"ours_{mode}",
+        np.asarray(res.vertices, dtype=np.float64),
+        np.asarray(res.faces, dtype=np.int64),
+        timings,
+        dict(report.get("counts") or {}),
+        {"model": {k: v for k, v in (report.get("model") or {}).items() if k in _MODEL_KEYS}},
+    )
+
+
+def run_method(
+    method: str, points: np.ndarray, *, resolution: int = 256, device: str = "auto"
+) -> MethodRun:
+    """Run one named method; any exception is caught and recorded as a failure.
+
+    Parameters
+    ----------
+    method : {"ours_adaptive", "ours_baseline", "poisson", "bpa"}
+    points : (n, 3) float
+        The input cloud (normalised GT frame).
+    resolution : int
+        Ours' grid resolution (the baseline's uniform grid too).
+    """
+    from pipeline.evaluation.peers import PEERS
+
+    t0 = time.perf_counter()
+    try:
+        if method in ("ours_adaptive", "ours_baseline"):
+            return run_ours(
+                points, mode=method.removeprefix("ours_"), resolution=resolution, device=device
+            )
+        if method in PEERS:
+            r = PEERS[method](points)
+            return MethodRun(method, r.vertices, r.faces, r.timings, {}, r.info)
+        raise ValueError(f"unknown method {method!r}; choose from ours_*, {', '.join(PEERS)}")
+    except Exception as exc:  # a failure is a result: counted, never dropped
+        return MethodRun(
+            method,
+            None,
+            None,
+            {"total": time.perf_counter() - t0},
+            error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}",
+        )

@@ -1,0 +1,238 @@
+"""Tables (Markdown and JSON), bar charts and the README summary from suite records.
+
+Means over a set: F1 and NC average every run, a failure counting 0; CD
+averages the runs that produced a mesh and the failures are counted beside it
+(a mean of inf says nothing). A CD within 10 % of the shape's sampling floor is
+marked ``°`` (saturated: the metric cannot tell it from the GT).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.evaluation.shapes import CATEGORY_ORDER
+
+SATURATION = 1.10  # CD <= 1.1 x floor is reported as saturated
+METRIC_LABELS = {"cd": "CD", "f1_0.005": "F1@0.005", "f1_0.01": "F1@0.01", "nc": "NC"}
+
+
+def _fmt(x: float, nd: int = 3) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "–"
+    if isinstance(x, float) and math.isinf(x):
+        return "fail"
+    return f"{x:.{nd}f}"
+
+
+def _categories(records: list[dict]) -> list[str]:
+    seen = {r["category"] for r in records}
+    return [c for c in CATEGORY_ORDER if c in seen] + sorted(seen - set(CATEGORY_ORDER))
+
+
+def _ordered(values, order) -> list:
+    return [v for v in order if v in values] + sorted(set(values) - set(order))
+
+
+def category_means(records: list[dict], floors: dict[str, dict]) -> dict:
+    """{variant: {category or "all": {method: {cd, f1_0.005, f1_0.01, nc, failed, n}}}}."""
+    out: dict = {}
+    for variant in sorted({r["variant"] for r in records}):
+        rv = [r for r in records if r["variant"] == variant]
+        groups = {c: [r for r in rv if r["category"] == c] for c in _categories(rv)}
+        groups["all"] = rv
+        out[variant] = {}
+        for cat, rs in groups.items():
+            out[variant][cat] = {}
+            shapes = sorted({r["shape"] for r in rs})
+            out[variant][cat]["floor"] = {
+                "cd": float(np.mean([floors[s]["cd"] for s in shapes])),
+                "f1_0.005": float(np.mean([floors[s]["f1_0.005"] for s in shapes])),
+            }
+            for m in sorted({r["method"] for r in rs}):
+                rm = [r for r in rs if r["method"] == m]
+                ok = [r for r in rm if not r["failed"]]
+                out[variant][cat][m] = {
+                    "cd": float(np.mean([r["cd"] for r in ok])) if ok else float("inf"),
+                    "f1_0.005": float(np.mean([r["f1_0.005"] for r in rm])),
+                    "f1_0.01": float(np.mean([r["f1_0.01"] for r in rm])),
+                    "nc": float(np.mean([r["nc"] for r in rm])),
+                    "failed": len(rm) - len(ok),
+                    "n": len(rm),
+                }
+    return out
+
+
+def variant_table(records: list[dict], floors: dict, variant: str, methods: list[str]) -> str:
+    """Markdown: per shape (grouped by category) then category means, one variant."""
+    rv = [r for r in records if r["variant"] == variant]
+    by = {(r["shape"], r["method"]): r for r in rv}
+    head = ["shape", "cat", "floor CD"]
+    for key, label in METRIC_LABELS.items():
+        head += [f"{label} {m}" for m in methods]
+        del key
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    shapes = sorted(
+        {(r["category"], r["shape"]) for r in rv},
+        key=lambda cs: (_categories(rv).index(cs[0]), cs[1]),
+    )
+    for cat, shape in shapes:
+        fl = floors[shape]
+        row = [shape, cat, _fmt(fl["cd"])]
+        for key in METRIC_LABELS:
+            for m in methods:
+                r = by.get((shape, m))
+                if r is None:
+                    row.append("–")
+                elif r["failed"]:
+                    row.append("fail")
+                else:
+                    cell = _fmt(r[key])
+                    if key == "cd" and r["cd"] <= SATURATION * fl["cd"]:
+                        cell += "°"
+                    row.append(cell)
+        lines.append("| " + " | ".join(row) + " |")
+    means = category_means(rv, floors)[variant]
+    lines.append("| **mean** | | | " + " | ".join([""] * (len(head) - 3)) + " |")
+    for cat, per in means.items():
+        row = [f"**{cat}**", "", _fmt(per["floor"]["cd"])]
+        for key in METRIC_LABELS:
+            for m in methods:
+                s = per.get(m)
+                if s is None:
+                    row.append("–")
+                    continue
+                cell = _fmt(s[key])
+                if key == "cd" and s["failed"]:
+                    cell += f" ({s['failed']}/{s['n']} failed)"
+                row.append(cell)
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def timing_table(records: list[dict], variant: str, methods: list[str]) -> str:
+    """Markdown: per-stage seconds and UDF evaluation counts, one variant."""
+    rv = [r for r in records if r["variant"] == variant]
+    head = ["shape", "method", "patch s", "udf s", "extract s", "total s", "UDF evals", "faces"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for shape in sorted({r["shape"] for r in rv}):
+        for m in methods:
+            r = next((x for x in rv if x["shape"] == shape and x["method"] == m), None)
+            if r is None:
+                continue
+            t = r.get("timings", {})
+            c = r.get("counts", {})
+            patch = t.get("patch", t.get("normals"))
+            udf = t.get("udf")
+            ext = t.get("extract", t.get("surface"))
+            lines.append(
+                "| "
+                + " | ".join(
+                    [
+                        shape,
+                        m,
+                        _fmt(patch, 2) if patch is not None else "–",
+                        _fmt(udf, 2) if udf is not None else "–",
+                        _fmt(ext, 2) if ext is not None else "–",
+                        _fmt(t.get("total"), 2) if t.get("total") is not None else "–",
+                        str(c.get("queries_evaluated", "–")),
+                        "fail" if r["failed"] else str(r.get("faces", "–")),
+                    ]
+                )
+                + " |"
+            )
+    lines.append("")
+    lines.append(
+        "Peers: `patch` = normal estimation and orientation, `extract` = Poisson/BPA surface step."
+    )
+    return "\n".join(lines)
+
+
+def speed_summary(records: list[dict]) -> str:
+    """Ours adaptive vs baseline: mean stage times and evaluation counts, as ratios."""
+    pairs = {}
+    for r in records:
+        if r["method"] in ("ours_adaptive", "ours_baseline") and not r["failed"]:
+            pairs.setdefault((r["shape"], r["variant"]), {})[r["method"]] = r
+    both = [p for p in pairs.values() if len(p) == 2]
+    if not both:
+        return "No pair of successful adaptive and baseline runs."
+    lines = [
+        "| stage | adaptive (mean s) | baseline (mean s) | baseline / adaptive |",
+        "|---|---|---|---|",
+    ]
+    for stage in ("patch", "udf", "extract", "total"):
+        a = [p["ours_adaptive"]["timings"].get(stage) for p in both]
+        b = [p["ours_baseline"]["timings"].get(stage) for p in both]
+        if any(x is None for x in a + b):
+            continue
+        ma, mb = float(np.mean(a)), float(np.mean(b))
+        lines.append(f"| {stage} | {ma:.2f} | {mb:.2f} | {mb / ma:.2f} |" if ma > 0 else "")
+    qa = [p["ours_adaptive"]["counts"].get("queries_evaluated") for p in both]
+    qb = [p["ours_baseline"]["counts"].get("queries_evaluated") for p in both]
+    if all(isinstance(x, int | float) for x in qa + qb):
+        lines.append(
+            f"| UDF evaluations | {np.mean(qa):.0f} | {np.mean(qb):.0f} | "
+            f"{np.mean(qb) / max(np.mean(qa), 1):.2f} |"
+        )
+    lines.append("")
+    lines.append(f"Over {len(both)} (shape, variant) pairs run in the same process.")
+    return "\n".join(lines)
+
+
+def plot_bars(records: list[dict], floors: dict, path: Path, *, metric: str) -> None:
+    """Grouped bars of a category-mean metric per method, one panel per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    means = category_means(records, floors)
+    variants = _ordered(means, ("clean", "noisy", "outliers", "sparse"))
+    methods = _ordered(
+        {r["method"] for r in records}, ("ours_adaptive", "ours_baseline", "poisson", "bpa")
+    )
+    fig, axes = plt.subplots(
+        1, len(variants), figsize=(3.2 * len(variants), 2.6), dpi=90, squeeze=False
+    )
+    for ax, variant in zip(axes[0], variants, strict=True):
+        cats = list(means[variant])
+        x = np.arange(len(cats))
+        w = 0.8 / max(len(methods), 1)
+        for i, m in enumerate(methods):
+            vals = [means[variant][c].get(m, {}).get(metric, np.nan) for c in cats]
+            vals = [np.nan if v is None or math.isinf(v) else v for v in vals]
+            ax.bar(x + (i - (len(methods) - 1) / 2) * w, vals, w, label=m)
+        if metric in ("cd", "f1_0.005"):
+            fl = [means[variant][c]["floor"][metric] for c in cats]
+            ax.scatter(x, fl, marker="_", s=300, c="k", label="floor", zorder=3)
+        ax.set_xticks(x, cats, fontsize=7, rotation=30)
+        ax.set_title(variant, fontsize=8)
+        ax.tick_params(axis="y", labelsize=7)
+        if metric.startswith("f1") or metric == "nc":
+            ax.set_ylim(0, 1.02)
+    axes[0][0].set_ylabel(METRIC_LABELS.get(metric, metric), fontsize=8)
+    axes[0][-1].legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_json(obj, path: Path) -> None:
+    """JSON with inf written as the string "inf" (strict JSON has no infinity)."""
+
+    def clean(o):
+        if isinstance(o, float) and not math.isfinite(o):
+            return "inf" if o > 0 else ("-inf" if o < 0 else "nan")
+        if isinstance(o, dict):
+            return {str(k): clean(v) for k, v in o.items()}
+        if isinstance(o, list | tuple):
+            return [clean(v) for v in o]
+        if isinstance(o, np.generic):
+            return clean(o.item())
+        return o
+
+    path.write_text(json.dumps(clean(obj), indent=1))
