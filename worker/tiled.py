@@ -1,0 +1,362 @@
+"""Tiled jobs fanned out over Celery: tile the scan, one task per tile on the
+``gpu`` queue, and a merge when the last tile is in.
+
+A job whose options carry ``voxel`` (metres, or ``"auto"`` for point
+spacing) goes through :func:`fan_out` instead of the single-run path. The
+service app has no result backend (the job record is the result), so the
+chord is built the way Celery's Redis chord works inside: each finished tile
+adds its name to a Redis set; the task that completes the set (and wins a
+``SET NX`` guard) enqueues the merge, the chord's callback. Every object key
+is a function of the job id and tile name, so redelivered tasks (acks_late)
+overwrite instead of duplicating, and a tile already in the set is skipped.
+
+Storage layout under the job prefix::
+
+    tiles/manifest.json, tiles/<tile>.npy            (fan_out)
+    tiles/<tile>.mesh.npz, tiles/<tile>.report.json  (run_tile)
+    mesh.<fmt>, report.json, [tile_meshes/...]       (merge_job)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.tiling.run import PipelineTile, TileError, TileResult, reconstruct_tile
+from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
+
+log = logging.getLogger("geola.worker.tiled")
+
+TASK_TILE = "geola.tiled.tile"
+TASK_MERGE = "geola.tiled.merge"
+
+Enqueue = Callable[..., None]
+
+
+def tiles_prefix(rec: Any) -> str:
+    return rec.prefix + "tiles/"
+
+
+def _keys(live: Any, job_id: str) -> tuple[str, str, str]:
+    p = f"{live.p}tiled:{job_id}:"
+    return p + "done", p + "total", p + "merge"
+
+
+def _update(store: Any, rec: Any, **fields: Any) -> Any:
+    def change(r):
+        if r.state in ("succeeded", "failed", "cancelled"):
+            return False
+        for k, v in fields.items():
+            if k in ("counts", "timings"):
+                getattr(r, k).update(v)
+            else:
+                setattr(r, k, v)
+        return r
+
+    return store.update(rec.tenant, rec.id, change)
+
+
+def _finish(store: Any, live: Any, rec: Any, state: str, error: str | None) -> None:
+    from service.jobs import now_iso
+
+    def change(r):
+        if r.state in ("succeeded", "failed", "cancelled"):
+            return False
+        r.state, r.error, r.finished_at = state, error, now_iso()
+        if state == "cancelled":
+            r.stage = "cancelled"
+        return r
+
+    store.update(rec.tenant, rec.id, change)
+    live.clear_progress(rec.id)
+    live.forget_active(rec.id)
+
+
+def fan_out(
+    tenant: str,
+    job_id: str,
+    *,
+    settings: Any,
+    store: Any,
+    live: Any,
+    enqueue_tile: Enqueue,
+) -> str:
+    """Tile the job's input into storage and enqueue one tile task per tile.
+
+    ``enqueue_tile(tenant, job_id, tile_name)`` sends the task (Celery in
+    production, a direct call in tests).
+    """
+    from service.jobs import now_iso
+
+    rec = store.get(tenant, job_id)
+    if rec is None:
+        return "skipped: no such job"
+    if rec.state in ("succeeded", "failed", "cancelled"):
+        return f"skipped: already {rec.state}"
+    voxel = rec.options.get("voxel")
+    voxel = None if voxel in (None, "auto") else float(voxel)
+    resolution = int(rec.options.get("resolution", settings.default_resolution))
+    rec = _update(store, rec, state="running", stage="tile", progress=0.0, started_at=now_iso())
+    t0 = time.perf_counter()
+    prefix = tiles_prefix(rec)
+    with tempfile.TemporaryDirectory(prefix=f"geola-tile-{job_id}-") as tmp:
+        src = Path(tmp) / Path(rec.input.filename).name
+        store.storage.get_file(rec.input.key, src)
+        try:
+            manifest = tile_scan(src, Path(tmp) / "tiles", voxel=voxel, resolution=resolution)
+        except (ValueError, OSError) as exc:
+            _finish(store, live, rec, "failed", f"tiling failed: {type(exc).__name__}: {exc}")
+            return "failed"
+        for e in manifest.tiles:
+            store.storage.put_file(prefix + e.file, manifest.directory / e.file)
+        store.storage.put_file(prefix + MANIFEST, manifest.directory / MANIFEST)
+    names = [e.name for e in manifest.tiles]
+    if not names:
+        _finish(store, live, rec, "failed", "tiling found no finite points")
+        return "failed"
+    done_key, total_key, merge_key = _keys(live, job_id)
+    live.r.delete(done_key, merge_key)
+    live.r.set(total_key, len(names), ex=7 * 86400)
+    _update(
+        store,
+        rec,
+        stage="tiles",
+        progress=0.0,
+        counts={"tiles_total": len(names), "tiles_done": 0, "points_read": manifest.n_read},
+        timings={"tile": round(time.perf_counter() - t0, 4)},
+    )
+    live.set_progress(job_id, "tiles", 0.0)
+    for name in names:
+        enqueue_tile(tenant, job_id, name)
+    return f"fanned out: {len(names)} tiles"
+
+
+def run_tile(
+    tenant: str,
+    job_id: str,
+    name: str,
+    *,
+    settings: Any,
+    store: Any,
+    live: Any,
+    enqueue_merge: Enqueue,
+    reconstructor: Any = None,
+    retries: int = 1,
+) -> str:
+    """Reconstruct one tile (retried ``retries`` times), store its mesh, count it
+    done, and enqueue the merge when it was the last one.
+
+    A tile that still fails fails the job, naming the tile and the reason; a
+    cancel request (or a failed sibling) makes the remaining tiles skip.
+    """
+    rec = store.get(tenant, job_id)
+    if rec is None:
+        return "skipped: no such job"
+    if rec.state in ("succeeded", "failed", "cancelled"):
+        return f"skipped: job {rec.state}"
+    if rec.cancel_requested or live.cancel_requested(job_id):
+        _finish(store, live, rec, "cancelled", "cancelled while tiles were running")
+        return "cancelled"
+    done_key, total_key, merge_key = _keys(live, job_id)
+    if live.r.sismember(done_key, name):
+        return "skipped: tile already done"
+    prefix = tiles_prefix(rec)
+    if reconstructor is None:
+        reconstructor = PipelineTile(_options(rec, settings))
+    with tempfile.TemporaryDirectory(prefix=f"geola-{job_id}-{name}-") as tmp:
+        d = Path(tmp)
+        store.storage.get_file(prefix + MANIFEST, d / MANIFEST)
+        store.storage.get_file(prefix + f"{name}.npy", d / f"{name}.npy")
+        try:
+            res = reconstruct_tile(d, name, reconstructor=reconstructor, retries=retries)
+        except TileError as exc:
+            _finish(store, live, rec, "failed", str(exc))
+            return "failed"
+        store.storage.put_file(prefix + res.path.name, res.path)
+        store.storage.put_bytes(
+            prefix + f"{name}.report.json",
+            json.dumps(res.to_json(), default=str).encode(),
+            content_type="application/json",
+        )
+    live.r.sadd(done_key, name)
+    done = int(live.r.scard(done_key))
+    total = int(live.r.get(total_key) or 0)
+    frac = done / max(total, 1)
+    live.set_progress(job_id, "tiles", 0.95 * frac)
+    _update(store, rec, stage="tiles", progress=round(95.0 * frac, 1), counts={"tiles_done": done})
+    if total and done >= total and live.r.set(merge_key, "1", nx=True, ex=7 * 86400):
+        enqueue_merge(tenant, job_id)
+    return f"tile {name} done ({done}/{total})"
+
+
+def _options(rec: Any, settings: Any) -> Any:
+    from pipeline.reconstruct import ReconstructOptions
+
+    return ReconstructOptions(
+        mode=rec.options.get("mode", settings.default_mode),
+        resolution=int(rec.options.get("resolution", settings.default_resolution)),
+        device=settings.device,
+        weights=settings.weights,
+    )
+
+
+def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any) -> str:
+    """The chord callback: merge the tile meshes, store mesh(es), report and
+    optional per-tile meshes, and mark the job succeeded."""
+    from pipeline.meshio import save_mesh
+    from pipeline.tiling.run import merge_tile_results, write_tile_meshes
+    from service.jobs import Artifact, now_iso
+
+    rec = store.get(tenant, job_id)
+    if rec is None or rec.state in ("succeeded", "failed", "cancelled"):
+        return "skipped"
+    live.set_progress(job_id, "merge", 0.95)
+    _update(store, rec, stage="merge", progress=95.0)
+    t0 = time.perf_counter()
+    prefix = tiles_prefix(rec)
+    with tempfile.TemporaryDirectory(prefix=f"geola-merge-{job_id}-") as tmp:
+        d = Path(tmp)
+        store.storage.get_file(prefix + MANIFEST, d / MANIFEST)
+        manifest = TileManifest.load(d)
+        results, tile_reports = [], []
+        for e in manifest.tiles:
+            path = d / f"{e.name}.mesh.npz"
+            store.storage.get_file(prefix + path.name, path)
+            tr = json.loads(store.storage.get_bytes(prefix + f"{e.name}.report.json"))
+            tile_reports.append(tr)
+            results.append(
+                TileResult(e.name, e.n_points, tr["seconds"], tr["attempts"], path, tr["report"])
+            )
+        merged = merge_tile_results(manifest, results)
+        merge_s = time.perf_counter() - t0
+        artifacts = []
+        for fmt in rec.formats:
+            out = d / f"mesh.{fmt}"
+            save_mesh(merged.vertices, merged.faces, out)
+            key = rec.prefix + out.name
+            size = store.storage.put_file(key, out)
+            artifacts.append(Artifact(name=out.name, key=key, bytes=size, kind="mesh"))
+        if rec.options.get("tile_meshes"):
+            index = write_tile_meshes(manifest, merged, d / "tile_meshes")
+            for f in sorted(index.parent.iterdir()):
+                key = rec.prefix + "tile_meshes/" + f.name
+                size = store.storage.put_file(key, f)
+                kind = "report" if f.suffix == ".json" else "mesh"
+                artifacts.append(
+                    Artifact(name="tile_meshes/" + f.name, key=key, bytes=size, kind=kind)
+                )
+        tile_seconds = [t["seconds"] for t in tile_reports]
+        report = {
+            "job": {"id": rec.id, "input": rec.input.filename, "tiled": True},
+            "plan": manifest.plan.to_json(),
+            "tiler": manifest.timings,
+            "tiles": tile_reports,
+            "merge": merged.info,
+            "timings": {
+                "tiles_sum": float(np.sum(tile_seconds)),
+                "tile_max": float(np.max(tile_seconds)),
+                "merge": merge_s,
+            },
+        }
+        body = json.dumps(report, indent=1, default=str).encode()
+        store.storage.put_bytes(rec.prefix + "report.json", body, content_type="application/json")
+        artifacts.append(
+            Artifact(
+                name="report.json", key=rec.prefix + "report.json", bytes=len(body), kind="report"
+            )
+        )
+
+    def done(r):
+        if r.state in ("succeeded", "failed", "cancelled"):
+            return False
+        r.state, r.stage, r.progress, r.finished_at = "succeeded", "done", 100.0, now_iso()
+        r.timings.update({"merge": round(merge_s, 4), "tiles_sum": round(sum(tile_seconds), 4)})
+        r.counts.update(
+            {
+                "vertices": int(len(merged.vertices)),
+                "faces": int(len(merged.faces)),
+                "seam_boundary_edges": int(merged.info.get("seam_boundary_edges", 0)),
+            }
+        )
+        r.artifacts = [a for a in r.artifacts if a.kind in ("input", "gt")] + artifacts
+        return r
+
+    store.update(tenant, job_id, done)
+    live.clear_progress(job_id)
+    live.forget_active(job_id)
+    return "succeeded"
+
+
+# Celery wiring -----------------------------------------------------------------
+# Own clients per process (made after fork), the same way worker.tasks makes its
+# own; importing worker.tasks here would be circular once it imports this module.
+_clients: dict[int, tuple[Any, Any, Any]] = {}
+
+
+def _resources() -> tuple[Any, Any, Any]:
+    import os
+
+    from service.config import get_settings
+    from service.jobs import JobStore
+    from service.live import Live
+    from service.storage import make_storage
+
+    pid = os.getpid()
+    if pid not in _clients:
+        settings = get_settings()
+        live = Live.from_settings(settings)
+        _clients[pid] = (settings, JobStore(make_storage(settings), live), live)
+    return _clients[pid]
+
+
+def _send_tile(tenant: str, job_id: str, name: str) -> None:
+    settings, _, _ = _resources()
+    celery_app.send_task(TASK_TILE, args=[tenant, job_id, name], queue=settings.queue_gpu)
+
+
+def _send_merge(tenant: str, job_id: str) -> None:
+    settings, _, _ = _resources()
+    celery_app.send_task(TASK_MERGE, args=[tenant, job_id], queue=settings.queue_cpu)
+
+
+def start_tiled(tenant: str, job_id: str) -> str:
+    """Entry point for the service's reconstruct task when a job has ``voxel``."""
+    settings, store, live = _resources()
+    return fan_out(
+        tenant, job_id, settings=settings, store=store, live=live, enqueue_tile=_send_tile
+    )
+
+
+try:  # the service's app; absent in a pipeline-only install
+    from worker.app import celery_app
+except ModuleNotFoundError as _exc:  # pragma: no cover - depends on the install
+    celery_app = None
+    log.debug("Celery wiring skipped: %s", _exc)
+else:
+
+    @celery_app.task(name=TASK_TILE, bind=True, acks_late=True, reject_on_worker_lost=True)
+    def tile_task(self, tenant: str, job_id: str, name: str) -> str:
+        """One tile on the gpu queue."""
+        settings, store, live = _resources()
+        return run_tile(
+            tenant,
+            job_id,
+            name,
+            settings=settings,
+            store=store,
+            live=live,
+            enqueue_merge=_send_merge,
+        )
+
+    @celery_app.task(name=TASK_MERGE, bind=True, acks_late=True, reject_on_worker_lost=True)
+    def merge_task(self, tenant: str, job_id: str) -> str:
+        """The chord callback (cpu queue): merge once every tile is in."""
+        settings, store, live = _resources()
+        return merge_job(tenant, job_id, settings=settings, store=store, live=live)
