@@ -57,6 +57,9 @@ class TrainConfig:
     val_every: int = 500
     ckpt_every: int = 500
     threads: int = 1
+    time_budget_s: float | None = (
+        None  # stop (and finish the LR decay) after this much training time
+    )
     device: str = "auto"
     name: str = "losf-small"
 

@@ -142,13 +142,14 @@ def train(
     gen = torch.Generator().manual_seed(config.seed)
     model = LocalUDFNet(config.model).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    step, best = 0, math.inf
+    step, best, elapsed0 = 0, math.inf, 0.0
     last = out / "last.ckpt"
     if resume and last.is_file():
         ck = torch.load(last, map_location="cpu", weights_only=True)
         model.load_state_dict(ck["weights"])
         opt.load_state_dict(ck["optimiser"])
         step, best = int(ck["step"]), float(ck.get("best", math.inf))
+        elapsed0 = float(ck.get("elapsed", 0.0))
         gen.manual_seed(config.seed + step)
         log(f"resumed from {last} at step {step}")
     (out / "config.json").write_text(
@@ -168,7 +169,12 @@ def train(
         1, config.dataset_chunk // config.batch
     )  # about one epoch of new data per chunk
     model.train()
-    while step < config.steps:
+    budget = config.time_budget_s
+
+    def elapsed() -> float:
+        return elapsed0 + time.time() - t0
+
+    while step < config.steps and (budget is None or elapsed() < budget):
         if step % gen_every == 0 and pool.size < _pool_target(config, step):
             pool.grow()
         q_all, p_all, u_all = pool.tensors()
@@ -177,7 +183,7 @@ def train(
         q = torch.einsum("bij,bj->bi", rot, q_all[idx]).to(device)
         p = torch.einsum("bij,bkj->bki", rot, p_all[idx]).to(device)
         u = u_all[idx].to(device)
-        lr = _lr(config, step)
+        lr = _lr(config, step, elapsed() / budget if budget else 0.0)
         for g in opt.param_groups:
             g["lr"] = lr
         loss = l1_loss(model, q, p, u)
@@ -188,7 +194,8 @@ def train(
         lv = loss.item()
         running = lv if running is None else 0.98 * running + 0.02 * lv
         stats = {"loss": running, "lr": lr, "pool": pool.size}
-        if step % config.val_every == 0 or step == config.steps:
+        done = step == config.steps or (budget is not None and elapsed() >= budget)
+        if step % config.val_every == 0 or done:
             mae = evaluate_mae(model, val, r=synth.r)
             stats["val_mae_r"] = mae
             if mae < best:
@@ -209,19 +216,20 @@ def train(
                 f"step {step}: loss {running:.4f} val MAE {mae:.4f} r (best {best:.4f}) pool {pool.size} "
                 f"{time.time() - t0:.0f}s"
             )
-        if step % config.ckpt_every == 0 or step == config.steps:
+        if step % config.ckpt_every == 0 or done:
             ck = {
                 "step": step,
                 "weights": model.state_dict(),
                 "optimiser": opt.state_dict(),
                 "config": config.to_dict(),
                 "best": best,
+                "elapsed": elapsed(),
             }
             torch.save(ck, out / "last.tmp")
             (out / "last.tmp").replace(last)
         if progress is not None:
             progress(step, stats)
-    return {"step": step, "loss": running, "val_mae_r": best, "seconds": time.time() - t0}
+    return {"step": step, "loss": running, "val_mae_r": best, "seconds": elapsed()}
 
 
 def _pool_target(cfg: TrainConfig, step: int) -> int:
@@ -230,11 +238,12 @@ def _pool_target(cfg: TrainConfig, step: int) -> int:
     return min(cfg.dataset_size, (step // gen_every + 1) * cfg.dataset_chunk)
 
 
-def _lr(cfg: TrainConfig, step: int) -> float:
+def _lr(cfg: TrainConfig, step: int, time_frac: float = 0.0) -> float:
+    """Linear warm-up, then cosine decay over steps or over the time budget, whichever ends first."""
     warm = min(200, cfg.steps // 10 + 1)
     if step < warm:
         return cfg.lr * (step + 1) / warm
-    t = (step - warm) / max(1, cfg.steps - warm)
+    t = max((step - warm) / max(1, cfg.steps - warm), time_frac)
     return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * min(1.0, t)))
 
 
