@@ -47,10 +47,7 @@ def surface_variation(patches: np.ndarray, mask: np.ndarray | None = None) -> np
     mean = np.einsum("mg,mgi->mi", w, p) / safe[:, None]
     c = (p - mean[:, None, :]) * w[:, :, None]
     cov = np.matmul(c.transpose(0, 2, 1), c) / safe[:, None, None]
-    lam = np.clip(np.linalg.eigvalsh(cov), 0.0, None)
-    tot = lam.sum(axis=1)
-    ok = (cnt >= 3) & (tot > 0)
-    return np.where(ok, lam[:, 0] / np.where(ok, tot, 1.0), 0.0)
+    return _variation(cov, cnt)
 
 
 def neighbourhood_variation(
@@ -70,20 +67,37 @@ def neighbourhood_variation(
     (m,) float64
     """
     pts = np.asarray(points, dtype=np.float64)
-    pad = np.concatenate([pts, np.zeros((1, 3))])
     m = len(neighbours)
     r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
     out = np.zeros(m)
     for s in range(0, m, _CHUNK):
         sl = slice(s, min(s + _CHUNK, m))
-        cnt = (neighbours.dist[sl] <= r[sl, None]).sum(axis=1)
-        g = int(cnt.max(initial=0))
-        if g < 3:
+        within = neighbours.dist[sl] <= r[sl, None]
+        cnt = within.sum(axis=1)
+        if cnt.max(initial=0) < 3:
             continue
-        # the lists are sorted: the points within r are a prefix of at most g columns
-        idx = neighbours.index[sl, :g]
-        mask = np.arange(g)[None, :] < cnt[:, None]
-        # centre on the nearest point first: small numbers, no cancellation in the covariance
-        p = pad[idx] - pad[idx[:, :1]]
-        out[sl] = surface_variation(p, mask)
+        # only the (query, point) pairs inside the radius: no padding to the longest list
+        row, col = np.nonzero(within)
+        ids = neighbours.index[sl][row, col]
+        # centre on each query's nearest point: small numbers, no cancellation below
+        ref = pts[neighbours.index[sl][:, 0].clip(max=len(pts) - 1)]
+        p = pts[ids] - ref[row]
+        n = len(cnt)
+        s1 = np.stack([np.bincount(row, p[:, i], minlength=n) for i in range(3)], axis=1)
+        s2 = np.empty((n, 3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                s2[:, i, j] = s2[:, j, i] = np.bincount(row, p[:, i] * p[:, j], minlength=n)
+        safe = np.maximum(cnt, 1)[:, None]
+        mean = s1 / safe
+        cov = s2 / safe[:, :, None] - mean[:, :, None] * mean[:, None, :]
+        out[sl] = _variation(cov, cnt)
     return out
+
+
+def _variation(cov: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+    """l0 / (l0 + l1 + l2) of (m, 3, 3) covariances; 0 under 3 points or no spread."""
+    lam = np.clip(np.linalg.eigvalsh(cov), 0.0, None)
+    tot = lam.sum(axis=1)
+    ok = (cnt >= 3) & (tot > 0)
+    return np.where(ok, lam[:, 0] / np.where(ok, tot, 1.0), 0.0)

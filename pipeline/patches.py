@@ -50,8 +50,8 @@ def resample_columns(
     if (counts < 1).any():
         raise ValueError("every patch needs at least one point")
     m = len(counts)
-    slot = np.arange(k, dtype=np.int64)[None, :]
-    c = counts[:, None]
+    slot = np.arange(k, dtype=np.int32)[None, :]
+    c = counts[:, None].astype(np.int32)
     cols = np.where(duplicate[:, None], slot % c, np.minimum(slot, c - 1))
     centroid = (~duplicate[:, None]) & (slot >= c)
     big = np.flatnonzero(counts > k)
@@ -107,23 +107,28 @@ def build_patches(
     dup = np.broadcast_to(np.asarray(duplicate, dtype=bool), (m,))
     avail = np.isfinite(neighbours.dist).sum(axis=1)
     counts = np.maximum(neighbours.count_within(r), np.minimum(avail, min_points))
-    out = np.zeros((m, k, 3), dtype=np.float32)
     ok = counts > 0
     if not ok.any():
-        return out, counts
-    rows = np.flatnonzero(ok)
+        return np.zeros((m, k, 3), dtype=np.float32), counts
+    rows = np.flatnonzero(ok) if not ok.all() else np.arange(m)
     g = int(counts.max())  # the patch points are a prefix of the sorted lists
-    index = neighbours.index[:, :g]
-    cols, cen = resample_columns(counts[rows], k=k, duplicate=dup[rows], rng=rng)
+    index = neighbours.index[rows, :g]
+    c = counts[rows]
+    cols, cen = resample_columns(c, k=k, duplicate=dup[rows], rng=rng)
     pts = np.asarray(points, dtype=np.float32)
-    idx = index[rows[:, None], cols]
-    patch = pts[idx]
+    ids = np.take_along_axis(index, cols, axis=1).astype(np.int64)
     if cen.any():
-        # centroid of the patch's own points (columns < count), not of the padding
-        within = np.arange(g)[None, :] < counts[rows, None]
-        safe = np.where(within, index[rows], 0)
-        csum = np.einsum("mg,mgi->mi", within.astype(np.float32), pts[safe])
-        centre = csum / counts[rows, None].astype(np.float32)
-        patch = np.where(cen[:, :, None], centre[:, None, :], patch)
+        # centroids of the patches' own points (columns < count), appended to the point
+        # table so that one gather builds every patch (no full-size np.where pass)
+        within = np.arange(g)[None, :] < c[:, None]
+        safe = np.where(within, index, 0)
+        centre = np.einsum("mg,mgi->mi", within.astype(np.float32), pts[safe])
+        centre /= c[:, None].astype(np.float32)
+        pts = np.concatenate([pts, centre])
+        ids = np.where(cen, len(points) + np.arange(len(rows))[:, None], ids)
+    patch = pts[ids]
+    if len(rows) == m:
+        return patch, counts
+    out = np.zeros((m, k, 3), dtype=np.float32)
     out[rows] = patch
     return out, counts

@@ -247,6 +247,14 @@ def near_surface_neighbours(
     k = max(int(k), min_neighbours + 1)
     for start in range(0, len(cand), chunk):
         sites = cand[start : start + chunk]
+        # cheap 1-NN pre-filter: a site with no point within radius cannot qualify,
+        # and the full gather is costly only on the sites that remain
+        d1, _ = tree.query(
+            grid.xyz(sites), k=1, distance_upper_bound=radius * (1 + 1e-6), workers=workers
+        )
+        sites = sites[np.isfinite(d1)]
+        if len(sites) == 0:
+            continue
         nb = gather_neighbours(tree, grid.xyz(sites), radius=gather_radius, k=k, workers=workers)
         keep = nb.count_within(radius) > min_neighbours
         if keep.any():

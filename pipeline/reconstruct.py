@@ -106,7 +106,8 @@ class ReconstructOptions:
     s_max, s_min, alpha, beta : float
         Shape of the radius schedule s(sigma).
     iso : float, optional
-        Extraction iso-value (unit-cube units); None = the extractor's default.
+        Extraction iso-value in fine-grid spacings (the extractor's convention);
+        None = the extractor's default.
     cut : bool
         Run the extractor's min-cut to one layer (open surfaces).
     seed : int
@@ -418,9 +419,12 @@ def reconstruct(
     prog("udf", 1.0)
 
     t = time.perf_counter()
-    ext = _extract(
-        udf, grid.bounds, iso=o.iso, cut=o.cut, device=o.device, progress=prog.stage("extract")
-    )
+    try:
+        ext = _extract(
+            udf, grid.bounds, iso=o.iso, cut=o.cut, device=o.device, progress=prog.stage("extract")
+        )
+    except RuntimeError as exc:  # the extractor's "no surface below the iso-value"
+        raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
     timings["extract"] = time.perf_counter() - t
     if len(ext.faces) == 0:
         raise ReconstructionError(f"{pc.source}: the extractor found no surface")

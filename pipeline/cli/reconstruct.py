@@ -37,7 +37,7 @@ def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
         default=None,
         help="sigma above which a coarse query refines (negative: no refinement)",
     )
-    p.add_argument("--iso", type=float, default=None, help="extraction iso-value (unit cube)")
+    p.add_argument("--iso", type=float, default=None, help="extraction iso-value in grid spacings")
     p.add_argument("--no-cut", action="store_true", help="skip the min-cut to one layer")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
