@@ -33,6 +33,12 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
     p.add_argument("--meshes", type=Path, help="GT mesh folder (default shared data/meshes)")
     p.add_argument("--scans", type=Path, help="real scan folder (default shared data/scans)")
     p.add_argument("--no-scans", action="store_true", help="skip the real scans")
+    p.add_argument(
+        "--budget-min",
+        type=float,
+        help="start no new (variant, shape) block after this many minutes; the rest is "
+        "listed as not run",
+    )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     p.add_argument(
         "--report-only",
@@ -78,6 +84,7 @@ def _run(args: argparse.Namespace) -> int:
         methods=args.methods,
         resolution=args.resolution,
         device=args.device,
+        budget_s=None if args.budget_min is None else args.budget_min * 60,
         scans=False if args.no_scans else None,
         command=_command_line(args, suite),
     )
@@ -85,6 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         cfg.validate()
         if args.report_only:
             rec = load_records(out / "records.json")
+            cfg.extra["not_run"] = rec.get("meta", {}).get("not_run", [])
             write_report(
                 cfg,
                 rec["records"],

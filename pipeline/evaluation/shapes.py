@@ -45,7 +45,8 @@ def category_of(stem: str) -> str:
 SUITES: dict[str, dict] = {
     "dev": {
         "shapes": None,
-        "variants": ("clean", "noisy", "outliers", "sparse"),
+        # run order: the variants where methods differ first, saturated clean last
+        "variants": ("noisy", "outliers", "sparse", "clean"),
         "methods": METHODS,
         "resolution": 256,
         "scans": True,

@@ -55,6 +55,7 @@ class SuiteConfig:
     device: str = "auto"
     scans: bool = True
     preview_variant: str | None = "noisy"
+    budget_s: float | None = None
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -135,19 +136,33 @@ def machine() -> dict:
 
 
 def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
-    """Run the suite and write everything under ``cfg.out``; returns the report data."""
+    """Run the suite and write everything under ``cfg.out``; returns the report data.
+
+    Order: the real scans first (short), then variant by variant (in
+    ``cfg.variants`` order), every shape within a variant, so a time budget
+    that runs out leaves whole variants rather than a few whole shapes. With
+    ``cfg.budget_s`` set, no new (variant, shape) block starts after the budget;
+    the blocks left out are listed in the summary as "not run" (they are not
+    failures: nothing was attempted).
+    """
     cfg.validate()
     out = Path(cfg.out)
     (out / "previews").mkdir(parents=True, exist_ok=True)
     files = find_shapes(cfg.meshes_dir, cfg.shapes)
     t_start = time.perf_counter()
+    scans = run_scans(cfg, out, log=log) if cfg.scans and cfg.scans_dir else []
     records: list[dict] = []
     floors: dict[str, dict] = {}
+    gts: dict[str, trimesh.Trimesh] = {}
     for path in files:
-        shape = path.stem
-        gt, _ = normalise_gt(load_gt(path))
-        floors[shape] = sampling_floor(gt)
-        for variant in cfg.variants:
+        gts[path.stem], _ = normalise_gt(load_gt(path))
+        floors[path.stem] = sampling_floor(gts[path.stem])
+    not_run: list[tuple[str, str]] = []
+    for variant in cfg.variants:
+        for shape, gt in gts.items():
+            if cfg.budget_s is not None and time.perf_counter() - t_start > cfg.budget_s:
+                not_run.append((variant, shape))
+                continue
             points = sample_input(gt, variant)
             panels = [("GT", gt.vertices, gt.faces), (f"input ({variant})", points, None)]
             for method in cfg.methods:
@@ -167,16 +182,18 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
                 from pipeline.evaluation.render import render_panels
 
                 render_panels(panels, out / "previews" / f"{shape}.png", limits=(-0.62, 0.62))
-            _dump_partial(out, cfg, records, floors, t_start)
-    scans = run_scans(cfg, out, log=log) if cfg.scans and cfg.scans_dir else []
+            _dump_partial(out, cfg, records, floors, t_start, scans)
     runtime = time.perf_counter() - t_start
+    cfg.extra["not_run"] = not_run
     return write_report(cfg, records, floors, scans, runtime=runtime)
 
 
-def _dump_partial(out: Path, cfg: SuiteConfig, records, floors, t_start) -> None:
+def _dump_partial(out: Path, cfg: SuiteConfig, records, floors, t_start, scans) -> None:
     write_json(
         {
             "suite": cfg.name,
+            "command": cfg.command,
+            "scans": scans,
             "partial": True,
             "elapsed_s": time.perf_counter() - t_start,
             "floors": floors,
@@ -336,6 +353,19 @@ def write_report(
     return data
 
 
+def _not_run_lines(not_run) -> list[str]:
+    if not not_run:
+        return []
+    by: dict[str, list[str]] = {}
+    for variant, shape in not_run:
+        by.setdefault(variant, []).append(shape)
+    parts = [f"`{v}`: {len(s)} shapes ({', '.join(s)})" for v, s in by.items()]
+    return [
+        "**Not run** (time budget spent; not failures, nothing attempted): " + "; ".join(parts),
+        "",
+    ]
+
+
 def _legend() -> str:
     return (
         "CD = L1 Chamfer x100, F1 at 0.005 and 0.01, NC unsigned (EVAL.md; unit-cube frame, "
@@ -361,6 +391,7 @@ def _summary(meta, records, means, scans, methods, variants) -> str:
         f"failures: {n_fail} of {len(records)} runs.  ",
         f"Finished {meta['finished']}.",
         "",
+        *_not_run_lines(meta.get("not_run") or []),
         _legend(),
         "",
     ]

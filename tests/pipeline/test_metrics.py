@@ -66,7 +66,7 @@ def test_offset_half_the_surface_halves_recall():
         np.vstack([v, v + [1, 0, 0]]), [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], process=False
     )
     rec = gt.copy()
-    rec.vertices[4:, 2] += 0.5
+    rec.vertices[4:, 2] += 0.05  # beyond both thresholds; small keeps the k-d search short
     got = mesh_metrics(rec, gt)
     assert got["f1_0.01"] == pytest.approx(0.5, abs=0.01)
     assert got["nc"] > 0.99

@@ -1,0 +1,56 @@
+"""Tables and means from suite records: failures counted, saturation marked."""
+
+from __future__ import annotations
+
+import math
+
+from pipeline.evaluation.report import category_means, variant_table, write_json
+from pipeline.evaluation.suite import load_records
+from pipeline.metrics import failed_metrics
+
+FLOORS = {
+    "a": {"cd": 0.2, "f1_0.005": 0.98},
+    "b": {"cd": 0.3, "f1_0.005": 0.9},
+}
+
+
+def _rec(shape, method, cd, f1, cat="CAD"):
+    m = (
+        failed_metrics()
+        if cd is None
+        else {"cd": cd, "cd_l2": cd, "f1_0.005": f1, "f1_0.01": f1, "nc": 0.9, "failed": False}
+    )
+    return {"shape": shape, "category": cat, "variant": "noisy", "method": method, **m}
+
+
+RECORDS = [
+    _rec("a", "x", 0.21, 0.9),
+    _rec("b", "x", None, 0.0),
+    _rec("a", "y", 0.5, 0.6),
+    _rec("b", "y", 0.7, 0.4, cat="open"),
+]
+
+
+def test_failures_count_in_the_means():
+    means = category_means(RECORDS, FLOORS)["noisy"]
+    assert means["CAD"]["x"]["failed"] == 1 and means["CAD"]["x"]["n"] == 2
+    assert means["CAD"]["x"]["cd"] == 0.21  # over the successful run
+    assert means["CAD"]["x"]["f1_0.005"] == 0.45  # the failure counts as 0
+    assert means["all"]["y"]["cd"] == 0.6
+    assert means["all"]["floor"]["cd"] == 0.25
+
+
+def test_table_marks_saturation_and_failures():
+    md = variant_table(RECORDS, FLOORS, "noisy", ["x", "y"])
+    row_a = next(ln for ln in md.splitlines() if ln.startswith("| a |"))
+    assert "0.210°" in row_a  # within 10 % of the floor 0.2
+    assert "0.500°" not in row_a
+    row_b = next(ln for ln in md.splitlines() if ln.startswith("| b |"))
+    assert "fail" in row_b
+    assert "(1/2 failed)" in md
+
+
+def test_json_round_trip_keeps_inf(tmp_path):
+    write_json({"records": [failed_metrics()]}, tmp_path / "r.json")
+    back = load_records(tmp_path / "r.json")
+    assert math.isinf(back["records"][0]["cd"]) and back["records"][0]["failed"] is True
