@@ -18,19 +18,28 @@ VIEW = (35.0, 20.0)
 SPLATS = 20_000
 
 
-def _view_basis(azim: float, elev: float) -> np.ndarray:
-    """Rows: screen x, screen y, towards the viewer."""
+def _view_basis(azim: float, elev: float, up: str = "y") -> np.ndarray:
+    """Rows: screen x, screen y, towards the viewer.
+
+    ``up="y"`` follows the OBJ convention most GT meshes use; LiDAR scans are
+    z-up.
+    """
     a, e = np.radians(azim), np.radians(elev)
-    # y is up (the OBJ convention most GT meshes follow)
-    towards = np.array([np.cos(e) * np.sin(a), np.sin(e), np.cos(e) * np.cos(a)])
-    right = np.cross([0.0, 1.0, 0.0], towards)
+    if up == "y":
+        towards = np.array([np.cos(e) * np.sin(a), np.sin(e), np.cos(e) * np.cos(a)])
+        up_vec = np.array([0.0, 1.0, 0.0])
+    elif up == "z":
+        towards = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+        up_vec = np.array([0.0, 0.0, 1.0])
+    else:
+        raise ValueError(f"up must be 'y' or 'z', got {up!r}")
+    right = np.cross(up_vec, towards)
     right /= np.linalg.norm(right)
     up = np.cross(towards, right)
     return np.stack([right, up, towards])
 
 
-def _draw(ax, points: np.ndarray, normals: np.ndarray | None, *, limits) -> None:
-    basis = _view_basis(*VIEW)
+def _draw(ax, points: np.ndarray, normals: np.ndarray | None, *, frame, basis) -> None:
     scr = points @ basis.T
     if normals is None:
         shade = np.full(len(points), 0.35)
@@ -50,8 +59,8 @@ def _draw(ax, points: np.ndarray, normals: np.ndarray | None, *, limits) -> None
         linewidths=0,
         rasterized=True,
     )
-    ax.set_xlim(*limits)
-    ax.set_ylim(*limits)
+    ax.set_xlim(*frame[0])
+    ax.set_ylim(*frame[1])
     ax.set_aspect("equal")
     ax.axis("off")
 
@@ -63,11 +72,13 @@ def render_panels(
     points: bool = False,
     limits: tuple[float, float] | None = None,
     panel_px: int = 200,
+    up: str = "y",
 ) -> None:
     """Write one PNG with a row of panels (title, vertices, faces).
 
     A panel with ``faces=None`` is drawn as a point cloud; ``vertices=None`` as
-    "failed". All panels share one frame so sizes compare.
+    "failed". All panels share one frame so sizes compare: ``limits`` in
+    screen units, or (default) the extent of the first drawable panel.
     """
     import matplotlib
 
@@ -86,13 +97,15 @@ def render_panels(
         else:
             p, n = sample_surface(v, f, SPLATS, seed=0)
             drawn.append((title, p, n))
+    basis = _view_basis(*VIEW, up=up)
     if limits is None:
-        basis = _view_basis(*VIEW)
         ref = next((p for _, p, _ in drawn if p is not None), np.zeros((1, 3)))
         scr = ref @ basis.T
-        lo, hi = scr[:, :2].min(), scr[:, :2].max()
-        pad = 0.05 * (hi - lo + 1e-9)
-        limits = (lo - pad, hi + pad)
+        lo, hi = scr[:, :2].min(axis=0), scr[:, :2].max(axis=0)
+        centre, half = (lo + hi) / 2, 0.53 * float((hi - lo).max() + 1e-9)
+        frame = ((centre[0] - half, centre[0] + half), (centre[1] - half, centre[1] + half))
+    else:
+        frame = (tuple(limits), tuple(limits))
     dpi = 100
     fig, axes = plt.subplots(
         1, len(drawn), figsize=(panel_px * len(drawn) / dpi, (panel_px + 24) / dpi), dpi=dpi
@@ -104,7 +117,7 @@ def render_panels(
             ax.text(0.5, 0.5, "failed", ha="center", va="center", transform=ax.transAxes)
             ax.axis("off")
         else:
-            _draw(ax, p, None if points else n, limits=limits)
+            _draw(ax, p, None if points else n, frame=frame, basis=basis)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.9, wspace=0.02)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)

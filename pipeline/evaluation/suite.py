@@ -181,7 +181,7 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
             if variant == cfg.preview_variant:
                 from pipeline.evaluation.render import render_panels
 
-                render_panels(panels, out / "previews" / f"{shape}.png", limits=(-0.62, 0.62))
+                render_panels(panels, out / "previews" / f"{shape}.png")
             _dump_partial(out, cfg, records, floors, t_start, scans)
     runtime = time.perf_counter() - t_start
     cfg.extra["not_run"] = not_run
@@ -235,6 +235,7 @@ def run_scans(cfg: SuiteConfig, out: Path, *, log: Callable[[str], None] = print
             render_panels(
                 [("input", cloud.points, None), ("ours adaptive", v, res.faces)],
                 out / "previews" / f"scan_{path.stem}.png",
+                up="z",
             )
         except Exception as exc:  # a failed scan is reported, not dropped
             row["error"] = f"{type(exc).__name__}: {exc}"
