@@ -1,0 +1,37 @@
+"""`geola eval`: options reach the suite; a spent budget lists blocks as not run."""
+
+from __future__ import annotations
+
+import json
+
+from pipeline.cli import main
+from pipeline.evaluation.suite import SuiteConfig, run_suite
+from tests.paths import MESHES
+
+
+def test_zero_budget_runs_nothing_and_says_so(tmp_path):
+    cfg = SuiteConfig.named(
+        "quick", meshes_dir=MESHES, scans_dir=None, out=tmp_path, budget_s=0.0, command="t"
+    )
+    data = run_suite(cfg, log=lambda s: None)
+    assert data["records"] == []
+    assert len(data["meta"]["not_run"]) == 3  # 3 shapes x 1 variant, none attempted
+    summary = (tmp_path / "summary.md").read_text()
+    assert "**Not run**" in summary and "spot" in summary
+
+
+def test_cli_rejects_unknown_shape(tmp_path, capsys):
+    code = main(["eval", "--quick", "--shapes", "no_such_shape", "--out", str(tmp_path)])
+    assert code == 2
+    assert "no_such_shape" in capsys.readouterr().err
+
+
+def test_cli_report_only_rebuilds_from_records(tmp_path):
+    cfg = SuiteConfig.named(
+        "quick", meshes_dir=MESHES, scans_dir=None, out=tmp_path, budget_s=0.0, command="t"
+    )
+    run_suite(cfg, log=lambda s: None)
+    (tmp_path / "summary.md").unlink()
+    assert main(["eval", "--quick", "--out", str(tmp_path), "--report-only"]) == 0
+    assert "**Not run**" in (tmp_path / "summary.md").read_text()
+    assert json.loads((tmp_path / "records.json").read_text())["partial"] is False
