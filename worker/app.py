@@ -18,7 +18,7 @@ TASK_RECOVER = "geola.recover"
 
 def make_celery(settings=None) -> Celery:
     settings = settings or get_settings()
-    app = Celery("geola", broker=settings.redis_url, include=["worker.tasks"])
+    app = Celery("geola", broker=settings.redis_url, include=["worker.tasks", "worker.tiled"])
     app.conf.update(
         task_serializer="json",
         accept_content=["json"],

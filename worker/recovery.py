@@ -33,12 +33,15 @@ def recover_orphans(store: JobStore, live, send) -> list[str]:
         def change(r: JobRecord, flag=flag, job_id=job_id):
             if r.state != "running" or live.run_owner(job_id) is not None:
                 return False
+            if r.options.get("voxel") is not None:
+                flag["tiled"] = True  # tiled jobs hold no lease: their tasks recover by redelivery
+                return False
             r.state, r.stage = "queued", "requeued after worker loss"
             flag["requeue"] = True
             return r
 
         rec = store.update(tenant, job_id, change)
-        if rec is None or rec.state in TERMINAL:
+        if rec is None or rec.state in TERMINAL or flag.get("tiled"):
             live.forget_active(job_id)
             continue
         if flag.get("requeue"):

@@ -49,6 +49,11 @@ def enqueue(tenant: str, job_id: str) -> None:
 def reconstruct_job(self, tenant: str, job_id: str) -> str:
     """Run one job (idempotent: outputs are keyed by the job id; a finished job is skipped)."""
     store, live = resources()
+    rec = store.get(tenant, job_id)
+    if rec is not None and rec.options.get("voxel") is not None:
+        from .tiled import start_tiled  # tiles fan out as their own tasks
+
+        return start_tiled(tenant, job_id)
     owner = f"{self.request.hostname or socket.gethostname()}:{os.getpid()}"
     outcome = run_job(tenant, job_id, settings=_settings, store=store, live=live, owner=owner)
     log.info("job %s: %s", job_id, outcome)

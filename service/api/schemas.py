@@ -89,6 +89,10 @@ class UploadCreate(BaseModel):
     formats: list[MeshFormat] = Field(default_factory=lambda: ["ply"])
     name: str | None = None
     tags: list[str] = Field(default_factory=list)
+    voxel: float | Literal["auto"] | None = Field(
+        default=None, description="tiled job: voxel size (m) or 'auto'"
+    )
+    tile_meshes: bool = False
 
 
 class UploadPart(BaseModel):

@@ -20,10 +20,11 @@ def env(tmp_path, redis_url, redis_prefix):
     return JobStore(LocalStorage(tmp_path), live), live
 
 
-def _job(store, live, state):
+def _job(store, live, state, **options):
     rec = JobRecord(
-        id=new_job_id(), tenant="alpha", state=state, input=InputFile(key="k", filename="f.ply")
-    )
+        id=new_job_id(), tenant="alpha", state=state, options=options,
+        input=InputFile(key="k", filename="f.ply"),
+    )  # fmt: skip
     store.save(rec)
     live.track_active(rec.id, "alpha")
     return rec.id
@@ -53,4 +54,13 @@ def test_deleted_job_is_forgotten(env):
     job = _job(store, live, "running")
     store.delete("alpha", job)
     assert recover_orphans(store, live, lambda t, j: None) == []
+    assert job not in live.active_jobs()
+
+
+def test_tiled_jobs_are_left_to_their_tile_tasks(env):
+    """A tiled job is running without a lease by design: requeueing it would tile it twice."""
+    store, live = env
+    job = _job(store, live, "running", voxel="auto")
+    assert recover_orphans(store, live, lambda t, j: None) == []
+    assert store.get("alpha", job).state == "running"
     assert job not in live.active_jobs()

@@ -18,8 +18,15 @@ def safe_filename(name: str, *, default: str = "scan") -> str:
     return base[:120]
 
 
-def job_options(services: Services, *, mode, resolution, formats, name, tags) -> dict:
-    """Checked job options (422 naming the bad value)."""
+def job_options(
+    services: Services, *, mode, resolution, formats, name, tags, voxel=None, tile_meshes=None
+) -> dict:
+    """Checked job options (422 naming the bad value).
+
+    ``voxel`` (metres, or "auto") makes a tiled job: the worker splits the scan
+    into tiles of ``resolution`` voxels and reconstructs them as separate tasks
+    (worker/tiled.py); ``tile_meshes`` also stores each tile's mesh.
+    """
     s = services.settings
     mode = mode or s.default_mode
     if mode not in ("adaptive", "baseline"):
@@ -43,7 +50,24 @@ def job_options(services: Services, *, mode, resolution, formats, name, tags) ->
         raise HTTPException(422, "at most 32 tags of at most 64 characters")
     if name is not None and len(name) > 200:
         raise HTTPException(422, "name is longer than 200 characters")
-    return {"mode": mode, "resolution": res, "formats": formats, "name": name or None, "tags": tags}
+    if voxel in ("", None):
+        voxel = None
+    elif str(voxel).strip().lower() != "auto":
+        try:
+            voxel = float(voxel)
+        except (TypeError, ValueError):
+            raise HTTPException(
+                422, f"voxel must be a length in metres or 'auto', not {voxel!r}"
+            ) from None
+        if not voxel > 0:
+            raise HTTPException(422, f"voxel must be positive, not {voxel}")
+    else:
+        voxel = "auto"
+    tiles = str(tile_meshes).strip().lower() in ("1", "true", "yes", "on")
+    return {
+        "mode": mode, "resolution": res, "formats": formats, "name": name or None, "tags": tags,
+        "voxel": voxel, "tile_meshes": tiles,
+    }  # fmt: skip
 
 
 def new_record(
@@ -54,7 +78,12 @@ def new_record(
         tenant=tenant,
         name=opts["name"],
         tags=opts["tags"],
-        options={"mode": opts["mode"], "resolution": opts["resolution"]},
+        options={"mode": opts["mode"], "resolution": opts["resolution"]}
+        | (
+            {"voxel": opts["voxel"], "tile_meshes": opts["tile_meshes"]}
+            if opts.get("voxel")
+            else {}
+        ),
         formats=opts["formats"],
         input=inp,
         gt=gt,

@@ -45,6 +45,14 @@ _FORM_SCHEMA = {
                         "formats": {"type": "string", "description": "comma list of ply, obj, glb"},
                         "name": {"type": "string"},
                         "tags": {"type": "string", "description": "comma list"},
+                        "voxel": {
+                            "type": "string",
+                            "description": "tiled job: voxel size in metres or 'auto'",
+                        },
+                        "tile_meshes": {
+                            "type": "boolean",
+                            "description": "tiled job: also store each tile's mesh",
+                        },
                     },
                 }
             }
@@ -106,6 +114,8 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
             formats=f.get("formats"),
             name=f.get("name"),
             tags=f.get("tags"),
+            voxel=f.get("voxel"),
+            tile_meshes=f.get("tile_meshes"),
         )
         scan = form.files["file"]
         received = time.perf_counter() - t0

@@ -188,3 +188,19 @@ def test_delete_removes_everything(client, service_storage):
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
     assert client.delete(f"/v1/jobs/{job['id']}").status_code == 404
     assert list(service_storage.list(prefix)) == []
+
+
+def test_tiled_job_over_http(client):
+    """voxel=auto routes the job through worker/tiled.py: tiles fan out and merge."""
+    r = submit(client, SCANS / "laspy_simple.las", resolution=96, voxel="auto")
+    assert r.status_code == 202, r.text
+    assert r.json()["options"]["voxel"] == "auto"
+    job = wait_for(client, r.json()["id"])
+    assert job["state"] == "succeeded", job["error"]
+    assert (
+        job["counts"]["tiles_total"] >= 1
+        and job["counts"]["tiles_done"] == job["counts"]["tiles_total"]
+    )
+    mesh = client.get(f"/v1/jobs/{job['id']}/mesh")
+    assert mesh.status_code == 200 and len(mesh.content) > 100
+    assert submit(client, SCANS / "laspy_simple.las", voxel="-1").status_code == 422
