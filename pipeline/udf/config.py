@@ -18,6 +18,7 @@ class ModelConfig:
     n_sorted: int = 32  # nearest query-to-point distances (sorted) fed to the head
     head: int = 128  # first hidden width of the head
     k: int = 128  # points per patch
+    geo_features: bool = True  # detached PCA-plane / quadric-fit features for the head
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

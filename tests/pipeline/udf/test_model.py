@@ -112,3 +112,22 @@ def test_bad_config():
         LocalUDFNet(ModelConfig(n_sorted=200))
     with pytest.raises(ValueError, match="unknown model config"):
         ModelConfig.from_dict({"widht": 3})
+
+
+def test_geometric_features_exact_on_a_plane_and_rotation_invariant():
+    from pipeline.udf.model import N_GEO, geometric_features
+    from pipeline.udf.train import random_rotations
+
+    g = torch.Generator().manual_seed(5)
+    p = torch.rand(32, K, 3, generator=g, dtype=torch.float64) - 0.5
+    p[..., 2] = 0.0  # the plane z = 0
+    q = torch.rand(32, 3, generator=g, dtype=torch.float64) - 0.5
+    f = geometric_features(q, p)
+    assert f.shape == (32, N_GEO)
+    torch.testing.assert_close(f[:, 0], q[:, 2].abs())  # PCA plane distance
+    torch.testing.assert_close(f[:, 9], q[:, 2].abs(), atol=1e-6, rtol=0)  # quadric fit (flat)
+    rot = random_rotations(32, g).double()
+    f2 = geometric_features(
+        torch.einsum("bij,bj->bi", rot, q), torch.einsum("bij,bkj->bki", rot, p)
+    )
+    torch.testing.assert_close(f2, f, atol=1e-6, rtol=1e-6)
