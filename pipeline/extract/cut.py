@@ -10,7 +10,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from pipeline.extract.topology import face_adjacency, face_components
+from pipeline.extract.topology import face_adjacency, face_components, face_edges
 
 
 @dataclass(frozen=True)
@@ -167,8 +167,9 @@ def _cut_component(
     inf = float(cap.sum()) * 10.0 + 1.0
     best: tuple[float, np.ndarray] | None = None
     fraction = s.seed_fraction
-    tries = 0
-    for tries in range(s.retries + 1):
+    tries = -1
+    for _attempt in range(s.retries + 1):
+        tries += 1
         seed = int(rng.choice(candidates)) if len(candidates) else 0
         order = csgraph.breadth_first_order(graph, seed, directed=False, return_predecessors=False)
         region = order[: max(1, int(fraction * n))]
@@ -209,3 +210,64 @@ def _shared_edge_length(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarr
     order = np.argsort(~common, axis=1, kind="stable")[:, :2]
     va = np.take_along_axis(fa, order, axis=1)
     return np.linalg.norm(vertices[va[:, 0]] - vertices[va[:, 1]], axis=1)
+
+
+def peel_flaps(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    passes: int = 8,
+    rings: int = 3,
+    sliver_ratio: float = 0.1,
+    min_cos: float = 0.5,
+) -> np.ndarray:
+    """Remove strips of the other layer left along an open boundary by the cut.
+
+    The cut may pass a little beyond the fold crest, leaving a narrow strip of
+    the opposite layer folded back under the boundary, and faces of the
+    collapsed end of the cover standing across the surface. Their normals turn
+    away (cosine below ``min_cos``) from the area-weighted mean normal of their
+    ``rings``-ring neighbourhood, which the kept layer dominates; faces on the
+    boundary that do are removed, pass after pass, until none is left. So are boundary slivers (twice the area
+    below ``sliver_ratio`` times the longest edge squared): the collapsed
+    end of the cover, whose three vertices all lie on the boundary curve.
+
+    Returns
+    -------
+    keep : (f,) bool
+    """
+    keep = np.ones(len(faces), dtype=bool)
+    for _ in range(passes):
+        idx = np.nonzero(keep)[0]
+        sub = faces[idx]
+        if len(sub) == 0:
+            break
+        tri = vertices[sub]
+        an = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted normal
+        pairs, _ = face_adjacency(sub)
+        m = len(sub)
+        adj = sparse.coo_matrix(
+            (
+                np.ones(2 * len(pairs)),
+                (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]]),
+            ),
+            shape=(m, m),
+        ).tocsr()
+        avg = an.copy()
+        for _ in range(rings):
+            avg = avg + adj @ avg
+        _, eoc, counts = face_edges(sub)
+        on_boundary = (counts[eoc] == 1).any(1)
+        longest = np.max(
+            [np.sum((tri[:, a] - tri[:, b]) ** 2, axis=1) for a, b in ((0, 1), (1, 2), (2, 0))],
+            axis=0,
+        )
+        sliver = 2 * np.linalg.norm(an, axis=1) < sliver_ratio * np.maximum(longest, 1e-30)
+        cos = (an * avg).sum(1) / np.maximum(
+            np.linalg.norm(an, axis=1) * np.linalg.norm(avg, axis=1), 1e-30
+        )
+        flap = on_boundary & ((cos < min_cos) | sliver)
+        if not flap.any():
+            break
+        keep[idx[flap]] = False
+    return keep

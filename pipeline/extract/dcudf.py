@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.extract.cover import double_cover
-from pipeline.extract.cut import CutSettings, one_layer
+from pipeline.extract.cut import CutSettings, one_layer, peel_flaps
 from pipeline.extract.field import CallableField, cap_far_values, resolve_device
 from pipeline.extract.interpolate import GridField
 from pipeline.extract.optimise import ShrinkSchedule, shrink_cover
@@ -132,7 +132,7 @@ def extract_mesh(
         lo_i = np.maximum(np.floor(verts.min(0)).astype(int) - 3, 0)
         hi_i = np.minimum(np.ceil(verts.max(0)).astype(int) + 4, np.array(vol.shape))
         block = vol[lo_i[0] : hi_i[0], lo_i[1] : hi_i[1], lo_i[2] : hi_i[2]]
-        fld = GridField(block, lo_i, device=dev)
+        fld = GridField(block, lo_i, device=dev, kind=schedule.interpolation)
     else:
         fld = CallableField(field, lo=lo, h=h, device=dev)
     x = shrink_cover(
@@ -153,6 +153,7 @@ def extract_mesh(
     if cut:
         keep, rep = one_layer(x, faces, settings=cut_settings)
         faces = faces[keep]
+        faces = faces[peel_flaps(x, faces)]
         info.update(
             components=rep.components,
             sausages=rep.sausages,

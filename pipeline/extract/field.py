@@ -110,7 +110,10 @@ class CallableField:
         self.lo = torch.as_tensor(lo, dtype=torch.float32, device=device)
         self.h = float(h)
 
-    def cubic(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def cubic(
+        self, x: torch.Tensor, *, slot: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """u / h and grad u at index coordinates ``x``; ``slot`` is unused."""
         with torch.enable_grad():
             xw = (self.lo + x.detach() * self.h).requires_grad_(True)
             u = self.fn(xw)

@@ -40,7 +40,17 @@ class GridField:
     block. Both ``cubic`` and ``linear`` return ``(u, grad u)`` as float32.
     """
 
-    def __init__(self, udf: np.ndarray, origin: np.ndarray, *, device: torch.device):
+    def __init__(
+        self,
+        udf: np.ndarray,
+        origin: np.ndarray,
+        *,
+        device: torch.device,
+        kind: str = "catmull-rom",
+    ):
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
+        self.kind = kind
         udf = np.asarray(udf, dtype=np.float64)
         self.device = device
         self.origin = torch.as_tensor(np.asarray(origin, dtype=np.float32), device=device)
@@ -48,7 +58,10 @@ class GridField:
         self.shape = padded.shape
         # linear: |d| itself; cubic: B-spline coefficients of d^2 (interpolating)
         self._lin = torch.as_tensor(padded.astype(np.float32).ravel(), device=device)
-        coef = ndimage.spline_filter(padded * padded, order=3, mode="mirror", output=np.float64)
+        if kind == "bspline":
+            coef = ndimage.spline_filter(padded * padded, order=3, mode="mirror", output=np.float64)
+        else:
+            coef = padded * padded
         self._cub = torch.as_tensor(coef.astype(np.float32).ravel(), device=device)
         a, b, c = self.shape
         self._strides = torch.tensor([b * c, c, 1], dtype=torch.int64, device=device)
@@ -60,21 +73,50 @@ class GridField:
         self._off8 = (
             o2[:, None, None] * b * c + o2[None, :, None] * c + o2[None, None, :]
         ).reshape(-1)
+        self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         hi = torch.tensor(self.shape, dtype=torch.float32, device=device) - 1.0
         self._lo = torch.full((3,), float(_PAD), device=device)
         self._hi = hi - _PAD
+
+    def _gather(
+        self, table: torch.Tensor, offsets: torch.Tensor, base: torch.Tensor, slot: str | None
+    ) -> torch.Tensor:
+        """Stencil values (m, len(offsets)); with ``slot``, re-gathered only where the cell changed.
+
+        Vertices cross cell borders rarely once the cover has moved in, so
+        keeping each point's stencil from the previous call saves most gathers.
+        """
+        cached = self._cache.get(slot) if slot is not None else None
+        if cached is None or cached[0].shape != base.shape or cached[1].shape[1] != len(offsets):
+            vals = table[base[:, None] + offsets]
+            if slot is not None:
+                self._cache[slot] = (base.clone(), vals)
+            return vals
+        key, vals = cached
+        changed = torch.nonzero(key != base).squeeze(1)
+        if len(changed):
+            b = base[changed]
+            vals[changed] = table[b[:, None] + offsets]
+            key[changed] = b
+        return vals
 
     def _local(self, x: torch.Tensor) -> torch.Tensor:
         p = x - self.origin + _PAD
         return torch.minimum(torch.maximum(p, self._lo), self._hi)
 
-    def linear(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Trilinear |d| and its gradient at ``x`` (m, 3): cheap, a tenth of a cell off."""
+    def linear(
+        self, x: torch.Tensor, *, slot: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Trilinear |d| and its gradient at ``x`` (m, 3): cheap, a tenth of a cell off.
+
+        ``slot`` names a point set that is evaluated again and again (the
+        vertices), so that its stencils are cached between calls.
+        """
         p = self._local(x)
-        f = torch.clamp(torch.floor(p), max=self._hi - 1)
+        f = torch.floor(p)
         t = p - f
         base = (f.long() * self._strides).sum(1)
-        v = self._lin[base[:, None] + self._off8].view(-1, 2, 2, 2)
+        v = self._gather(self._lin, self._off8, base, slot).view(-1, 2, 2, 2)
         tx, ty, tz = t[:, 0, None], t[:, 1, None], t[:, 2, None]
         wz = torch.cat([1 - tz, tz], 1)
         vz = (v * wz[:, None, None, :]).sum(-1)  # (m, 2, 2)
@@ -88,14 +130,16 @@ class GridField:
         g = torch.stack([vyz[:, 1] - vyz[:, 0], (dy * wx).sum(-1), (dzy * wx).sum(-1)], 1)
         return u, g
 
-    def cubic(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """sqrt of the cubic B-spline of d^2 and its gradient at ``x`` (m, 3)."""
+    def cubic(
+        self, x: torch.Tensor, *, slot: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """sqrt of the cubic interpolant of d^2 and its gradient at ``x`` (m, 3)."""
         p = self._local(x)
         f = torch.floor(p)
         t = p - f
         base = ((f.long() - 1) * self._strides).sum(1)
-        c = self._cub[base[:, None] + self._off64].view(-1, 4, 4, 4)
-        w, dw = _bspline_weights(t)  # (m, 3, 4) each
+        c = self._gather(self._cub, self._off64, base, slot).view(-1, 4, 4, 4)
+        w, dw = KINDS[self.kind](t)  # (m, 3, 4) each
         wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
         dwx, dwy, dwz = dw[:, 0], dw[:, 1], dw[:, 2]
         cz = torch.einsum("mabc,mc->mab", c, wz)
@@ -119,3 +163,36 @@ def _bspline_weights(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     )
     dw = torch.stack([-0.5 * s * s, 1.5 * t2 - 2 * t, -1.5 * t2 + t + 0.5, 0.5 * t2], -1)
     return w, dw
+
+
+def _catmull_rom_weights(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Catmull-Rom (Keys a = -1/2) weights and derivatives for offsets t in [0, 1).
+
+    Interpolating, local (no prefilter) and exact for quadratics: d^2 of a
+    plane is reproduced exactly from the four sites around a point, whatever
+    lies beyond them (a second sheet, a medial ridge, a capped far value).
+    """
+    t2 = t * t
+    t3 = t2 * t
+    w = torch.stack(
+        [
+            (-t3 + 2 * t2 - t) / 2,
+            (3 * t3 - 5 * t2 + 2) / 2,
+            (-3 * t3 + 4 * t2 + t) / 2,
+            (t3 - t2) / 2,
+        ],
+        -1,
+    )
+    dw = torch.stack(
+        [
+            (-3 * t2 + 4 * t - 1) / 2,
+            (9 * t2 - 10 * t) / 2,
+            (-9 * t2 + 8 * t + 1) / 2,
+            (3 * t2 - 2 * t) / 2,
+        ],
+        -1,
+    )
+    return w, dw
+
+
+KINDS = {"catmull-rom": _catmull_rom_weights, "bspline": _bspline_weights}

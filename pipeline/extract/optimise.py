@@ -3,22 +3,28 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import torch
+from scipy import sparse
 
-from pipeline.extract.topology import face_edges
+from pipeline.extract.topology import face_adjacency, face_edges
 
 
 class Field(Protocol):
     """What the optimiser needs from a UDF: value and gradient in grid-index units."""
 
-    def linear(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def linear(
+        self, x: torch.Tensor, *, slot: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
 
-    def cubic(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def cubic(
+        self, x: torch.Tensor, *, slot: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass(frozen=True)
@@ -37,22 +43,33 @@ class ShrinkSchedule:
     the face centroids, so faces settle along their normals only.
     """
 
-    iterations: int = 100
-    warmup: int = 10
+    iterations: int = 60
+    warmup: int = 5
     lr: float = 0.1
     final_lr: float = 0.02
     laplacian: float = 8.6
-    cubic_from: int = 70
-    centroids_from: int = 70
-    normal_iterations: int = 20
+    cubic_from: int | None = None
+    centroids_from: int | None = None
+    normal_iterations: int = 0
     normal_lr: float = 0.01
     normal_weight: float = 0.5
     beta1: float = 0.9
     beta2: float = 0.99
+    interpolation: str = "catmull-rom"
+    projections: int = 2
+    unfold_passes: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "warmup", "cubic_from", "centroids_from", "normal_iterations"):
-            if getattr(self, name) < 0:
+        for name in (
+            "iterations",
+            "warmup",
+            "cubic_from",
+            "centroids_from",
+            "normal_iterations",
+            "projections",
+        ):
+            value = getattr(self, name)
+            if value is not None and value < 0:
                 raise ValueError(f"ShrinkSchedule.{name} must be >= 0, got {getattr(self, name)}")
         if self.lr <= 0 or self.normal_lr < 0:
             raise ValueError("ShrinkSchedule learning rates must be positive")
@@ -91,19 +108,23 @@ def shrink_cover(
     x = torch.as_tensor(vertices, dtype=torch.float32, device=device).clone()
     fc = torch.as_tensor(faces, dtype=torch.int64, device=device)
     edges, _, _ = face_edges(faces)
-    src = torch.as_tensor(np.r_[edges[:, 0], edges[:, 1]], device=device)
-    dst = torch.as_tensor(np.r_[edges[:, 1], edges[:, 0]], device=device)
-    deg = torch.zeros(nv, device=device).index_add_(0, src, torch.ones(len(src), device=device))
-    inv_deg = 1.0 / deg.clamp(min=1)[:, None]
-    flat_faces = fc.reshape(-1)
+    # mean of the neighbours (uniform Laplacian) and face centroids as CSR
+    # matrices: one sparse product each, several times faster than gather + index_add
+    src = np.r_[edges[:, 0], edges[:, 1]]
+    dst = np.r_[edges[:, 1], edges[:, 0]]
+    deg = np.bincount(src, minlength=nv).astype(np.float64)
+    neighbours = _csr(src, dst, 1.0 / np.maximum(deg[src], 1), (nv, nv), device)
+    rows = np.repeat(np.arange(nf), 3)
+    to_centroid = _csr(rows, faces.ravel(), np.full(3 * nf, 1 / 3), (nf, nv), device)
+    # scatter of face gradients to vertices: V/(3F) sum over the vertex's faces
+    from_faces = _csr(faces.ravel(), rows, np.full(3 * nf, nv / (3.0 * nf)), (nv, nf), device)
     w = _laplacian_weights(x, fc)[:, None]
-    ratio = nv / (3.0 * nf)  # gradients are scaled by V (Adam is scale-free)
 
     def neighbour_mean(z: torch.Tensor) -> torch.Tensor:
-        return torch.zeros_like(z).index_add_(0, src, z[dst]) * inv_deg
+        return neighbours @ z
 
     def scatter_faces(gf: torch.Tensor) -> torch.Tensor:
-        return torch.zeros_like(x).index_add_(0, flat_faces, gf.repeat_interleave(3, dim=0))
+        return from_faces @ gf
 
     m1 = torch.zeros_like(x)
     m2 = torch.zeros(nv, 1, device=device)
@@ -120,11 +141,12 @@ def shrink_cover(
         x.sub_(lr * mh / (vh.sqrt() + 1e-12))
 
     for it in range(s.iterations):
-        evaluate = field.cubic if it >= s.cubic_from else field.linear
-        _, g = evaluate(x)
-        if it >= s.centroids_from:
-            _, gc = evaluate(x[fc].mean(1))
-            g = g + ratio * scatter_faces(gc)
+        fine = s.cubic_from is not None and it >= s.cubic_from
+        evaluate = field.cubic if fine else field.linear
+        _, g = evaluate(x, slot="vertices")
+        if s.centroids_from is not None and it >= s.centroids_from:
+            _, gc = evaluate(to_centroid @ x, slot="centroids")
+            g = g + scatter_faces(gc)
         lx = x - neighbour_mean(x)
         y = w * lx
         g = g + (2.0 * s.laplacian) * (y - neighbour_mean(y))
@@ -133,7 +155,7 @@ def shrink_cover(
             progress((it + 1) / total)
 
     if s.normal_iterations:
-        c0 = x[fc].mean(1)
+        c0 = to_centroid @ x
         e1 = x[fc[:, 1]] - x[fc[:, 0]]
         e2 = x[fc[:, 2]] - x[fc[:, 0]]
         n0 = torch.nn.functional.normalize(torch.linalg.cross(e1, e2), dim=1, eps=1e-12)
@@ -142,18 +164,80 @@ def shrink_cover(
         m2.zero_()
         step = 0
         for it in range(s.normal_iterations):
-            _, g = field.cubic(x)
-            c = x[fc].mean(1)
-            _, gc = field.cubic(c)
+            _, g = field.cubic(x, slot="vertices")
+            c = to_centroid @ x
+            _, gc = field.cubic(c, slot="centroids")
             t = torch.linalg.cross(c - c0, n0)
             tn = t.norm(dim=1, keepdim=True).clamp(min=1e-9)
             gt = torch.linalg.cross(n0, t) / tn
-            g = g + ratio * scatter_faces(gc + s.normal_weight * gt)
+            g = g + scatter_faces(gc + s.normal_weight * gt)
             lr = s.normal_lr * 0.5 * (1 + math.cos(math.pi * it / s.normal_iterations))
             adam(g, lr)
             if progress is not None:
                 progress((s.iterations + it + 1) / total)
+    for _ in range(s.projections):
+        u, g = field.cubic(x, slot="vertices")
+        x.sub_(g * (u / (g * g).sum(1).clamp(min=0.25))[:, None])
+    if s.unfold_passes:
+        _unfold(x, faces, field, neighbour_mean, passes=s.unfold_passes)
     return x.double().cpu().numpy()
+
+
+def _unfold(
+    x: torch.Tensor,
+    faces: np.ndarray,
+    field: Field,
+    neighbour_mean: Callable[[torch.Tensor], torch.Tensor],
+    *,
+    passes: int,
+) -> None:
+    """Re-place the vertices of flipped slivers at their neighbours' mean, projected.
+
+    Projecting accurately onto the zero set can flip a marching-cubes sliver
+    (two of its vertices land on the surface in swapped order). A face whose
+    normal opposes those of at least two of its three edge-neighbours is such
+    a flip (a face on the fold of an open boundary opposes one at most); its
+    vertices move to their neighbours' mean and are projected again.
+    """
+    pairs, _ = face_adjacency(faces)
+    pa = torch.as_tensor(pairs[:, 0], device=x.device)
+    pb = torch.as_tensor(pairs[:, 1], device=x.device)
+    fc = torch.as_tensor(faces, device=x.device)
+    for _ in range(passes):
+        tri = x[fc]
+        n = torch.nn.functional.normalize(
+            torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=1, eps=1e-12
+        )
+        opposed = ((n[pa] * n[pb]).sum(1) < -0.5).float()
+        votes = torch.zeros(len(faces), device=x.device)
+        votes.index_add_(0, pa, opposed).index_add_(0, pb, opposed)
+        bad = torch.nonzero(votes >= 2).squeeze(1)
+        if len(bad) == 0:
+            return
+        vid = torch.unique(fc[bad].reshape(-1))
+        y = neighbour_mean(x)[vid]
+        u, g = field.cubic(y)
+        x[vid] = y - g * (u / (g * g).sum(1).clamp(min=0.25))[:, None]
+
+
+def _csr(
+    rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int], device
+) -> torch.Tensor:
+    """A float32 CSR matrix on ``device`` from COO arrays (duplicates summed).
+
+    Built by scipy (its COO-to-CSR conversion is linear time; torch's coalesce
+    sorts) and handed over as CSR arrays.
+    """
+    m = sparse.csr_matrix((vals, (rows, cols)), shape=shape)
+    m.sum_duplicates()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta"
+        return torch.sparse_csr_tensor(
+            torch.as_tensor(m.indptr.astype(np.int64)),
+            torch.as_tensor(m.indices.astype(np.int64)),
+            torch.as_tensor(m.data, dtype=torch.float32),
+            size=shape,
+        ).to(device)
 
 
 def _lr(it: int, s: ShrinkSchedule) -> float:

@@ -1,0 +1,153 @@
+"""Per-step times and accuracy of DCUDF extraction at 128^3 and 256^3.
+
+Exact UDF grids of a GT mesh (default: libigl_truck, normalised to the unit
+cube as in EVAL.md, grid over [-0.52, 0.52]^3 as in LoSF) are computed once in
+a narrow band (about 5 cells) with Open3D's exact point-to-triangle distance,
+the rest set to the far value 10, and cached under .cache/extract/.
+
+    .venv/bin/python benchmarks/bench_extract.py                # 128 and 256, truck
+    .venv/bin/python benchmarks/bench_extract.py --sizes 128 --mesh fandisk.obj
+    .venv/bin/python benchmarks/bench_extract.py --threads 2 --device auto
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.extract import ShrinkSchedule, extract_mesh  # noqa: E402
+from pipeline.extract.topology import (  # noqa: E402
+    boundary_edge_count,
+    face_components,
+    non_manifold_edge_count,
+)
+
+CACHE = REPO / ".cache" / "extract"
+MESHES = Path("/work/shared/data/meshes")
+HALF = 0.52
+FAR = 10.0
+BAND = 5  # cells
+
+
+def load_normalised(path: Path):
+    """GT mesh, bounding-box centre at 0, largest extent 1 (EVAL.md steps 1-2)."""
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh", process=True)
+    mesh.merge_vertices()
+    lo, hi = mesh.bounds
+    mesh.apply_translation(-(lo + hi) / 2)
+    mesh.apply_scale(1.0 / (hi - lo).max())
+    return mesh
+
+
+def exact_udf_grid(mesh, n: int) -> np.ndarray:
+    """Exact UDF on the n^3 grid over [-HALF, HALF]^3 within BAND cells, FAR elsewhere."""
+    import open3d as o3d
+    from scipy import ndimage
+
+    h = 2 * HALF / (n - 1)
+    pts, _ = __import__("trimesh").sample.sample_surface_even(
+        mesh, int(mesh.area / h**2 * 4), seed=0
+    )
+    near = np.zeros((n, n, n), dtype=bool)
+    idx = np.clip(np.rint((pts + HALF) / h).astype(int), 0, n - 1)
+    near[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    near = ndimage.binary_dilation(near, iterations=BAND)
+    sites = np.argwhere(near)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+        o3d.core.Tensor(mesh.faces.astype(np.uint32)),
+    )
+    q = (-HALF + sites * h).astype(np.float32)
+    d = scene.compute_distance(o3d.core.Tensor(q)).numpy()
+    grid = np.full((n, n, n), FAR, dtype=np.float32)
+    grid[sites[:, 0], sites[:, 1], sites[:, 2]] = d
+    return grid
+
+
+def cached_grid(mesh_name: str, n: int):
+    CACHE.mkdir(parents=True, exist_ok=True)
+    path = CACHE / f"{Path(mesh_name).stem}_{n}.npy"
+    mesh = load_normalised(MESHES / mesh_name)
+    if not path.exists():
+        t = time.perf_counter()
+        np.save(path, exact_udf_grid(mesh, n))
+        print(f"# cached {path.name} in {time.perf_counter() - t:.1f} s")
+    return np.load(path), mesh
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
+    ap.add_argument("--mesh", default="libigl_truck.obj")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument(
+        "--iterations", type=int, default=None, help="override ShrinkSchedule.iterations"
+    )
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    bounds = np.array([[-HALF] * 3, [HALF] * 3])
+    import open3d as o3d
+
+    rows = []
+    for n in args.sizes:
+        grid, mesh = cached_grid(args.mesh, n)
+        h = 2 * HALF / (n - 1)
+        kw = {}
+        if args.iterations is not None:
+            kw["schedule"] = ShrinkSchedule(iterations=args.iterations)
+        t = time.perf_counter()
+        res = extract_mesh(grid, bounds, device=args.device, **kw)
+        total = time.perf_counter() - t
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+            o3d.core.Tensor(mesh.faces.astype(np.uint32)),
+        )
+        d = scene.compute_distance(o3d.core.Tensor(res.vertices.astype(np.float32))).numpy() / h
+        comps = int(face_components(res.faces).max() + 1) if len(res.faces) else 0
+        rows.append(
+            (
+                n,
+                res.info["device"],
+                res.info["cover_vertices"],
+                len(res.faces),
+                *(res.timings[k] for k in ("cover", "optimise", "cut", "cleanup")),
+                total,
+                float(d.mean()),
+                float(np.percentile(d, 95)),
+                comps,
+                non_manifold_edge_count(res.faces),
+                boundary_edge_count(res.faces),
+            )
+        )
+    print(f"# mesh {args.mesh}, torch threads {args.threads}, distances in grid spacings h")
+    head = "| n | device | cover V | out F | cover s | optimise s | cut s | cleanup s | total s | mean d/h | p95 d/h | comps | non-manifold e | boundary e |"
+    print(head)
+    print(
+        "|" + "---|" * head.count("|")[:-1]
+        if False
+        else "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"
+    )
+    for r in rows:
+        print(
+            f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.2f} | {r[7]:.2f} | "
+            f"{r[8]:.2f} | {r[9]:.4f} | {r[10]:.3f} | {r[11]} | {r[12]} | {r[13]} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

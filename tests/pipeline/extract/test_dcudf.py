@@ -1,0 +1,195 @@
+"""DCUDF extraction on analytic UDF grids: accuracy, topology, manifoldness, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from pipeline.extract import ExtractResult, extract_mesh
+from pipeline.extract.topology import (
+    boundary_edge_count,
+    euler_characteristic,
+    face_adjacency,
+    face_components,
+    face_edges,
+    non_manifold_edge_count,
+    split_non_manifold_vertices,
+)
+from tests.pipeline.extract import shapes as S
+
+# Thresholds, in grid spacings h:
+# - output -> truth, mean over area samples: < 0.05 h (issue 4); we measure
+#   0.005-0.04 h at 64^3.
+# - truth -> output: mean < 0.1 h and max < 1.5 h. Open boundaries come out
+#   shrunk by up to about 1 h (the cut runs through the collapsed end of the
+#   cover), sharp cube corners are rounded by about 0.7 h; elsewhere it is the
+#   same few thousandths of h as above.
+# - folded face pairs (dihedral angle > 120 degrees): closed shapes at most 20
+#   (the cube's corners); open shapes only within 1 h of the output boundary and
+#   at most one per two boundary edges (the collapsed rim of the cover).
+MEAN_OUT = 0.05
+MEAN_IN = 0.1
+MAX_IN = 1.5
+FOLDS_CLOSED = 20
+
+
+def _folds(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Centroids of the face pairs folded over by more than 120 degrees, (k, 3)."""
+    pairs, _ = face_adjacency(f)
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    bad = (n[pairs[:, 0]] * n[pairs[:, 1]]).sum(1) < -0.5
+    return tri[pairs[bad, 0]].mean(1)
+
+
+def _check(shape: S.Shape, res: ExtractResult, n: int) -> dict:
+    h = 1.0 / (n - 1)
+    v, f = res.vertices, res.faces
+    assert v.dtype == np.float64 and f.dtype == np.int64 and v.shape[1] == 3 and f.shape[1] == 3
+    assert len(f) > 100
+    mesh = trimesh.Trimesh(v, f, process=False)
+    rng = np.random.default_rng(0)
+    out_pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=1)
+    d_out = shape.distance(out_pts) / h
+    true_pts = shape.sample(2000, rng)
+    _, d_in, _ = trimesh.proximity.closest_point(mesh, true_pts)
+    d_in = d_in / h
+    stats = {"out_mean": d_out.mean(), "in_mean": d_in.mean(), "in_max": d_in.max()}
+    assert d_out.mean() < MEAN_OUT, stats
+    assert d_in.mean() < MEAN_IN, stats
+    assert d_in.max() < MAX_IN, stats
+    assert int(face_components(f).max()) + 1 == shape.components
+    assert euler_characteristic(f) == shape.euler
+    assert non_manifold_edge_count(f) == 0
+    # no non-manifold vertex: splitting fans adds no vertex
+    v2, _ = split_non_manifold_vertices(v, f)
+    assert len(v2) == len(v)
+    n_boundary = boundary_edge_count(f)
+    folds = _folds(v, f)
+    if shape.open:
+        assert n_boundary > 0  # the open boundary is kept
+        assert len(folds) <= n_boundary / 2, (len(folds), n_boundary)
+        if len(folds):
+            e, _, counts = face_edges(f)
+            bv = v[np.unique(e[counts == 1])]
+            near = np.min(np.linalg.norm(folds[:, None] - bv[None], axis=2), axis=1) / h
+            assert near.max() < 1.0
+    else:
+        assert n_boundary == 0
+        assert len(folds) <= FOLDS_CLOSED
+    return stats
+
+
+CASES = [
+    (S.sphere(), 64),
+    (S.hemisphere(), 64),
+    (S.sheet(), 64),
+    (S.two_sheets(4.0 / 63), 64),
+    (S.cube(), 64),
+    (S.cylinder(), 64),
+    (S.sphere(0.4), 128),
+]
+
+
+@pytest.mark.parametrize(("shape", "n"), CASES, ids=[f"{s.name}-{n}" for s, n in CASES])
+def test_analytic_shapes(shape: S.Shape, n: int) -> None:
+    torch.manual_seed(0)
+    res = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu")
+    _check(shape, res, n)
+    assert set(res.timings) == {"cover", "optimise", "cut", "cleanup"}
+    assert all(t >= 0 for t in res.timings.values())
+
+
+def test_far_values_next_to_the_band_do_not_hurt() -> None:
+    """Sites beyond 2.5 h hold the 'not evaluated' value 10, as the pipeline passes them."""
+    n = 64
+    h = 1.0 / (n - 1)
+    shape = S.hemisphere()
+    udf = S.grid(shape, n)
+    udf[udf > 2.5 * h] = 10.0
+    res = extract_mesh(udf, S.BOUNDS, device="cpu")
+    _check(shape, res, n)
+
+
+def test_world_frame_of_an_offset_box() -> None:
+    """A box not starting at -1 (the reference's grid-to-world bug) maps sites exactly."""
+    n = 48
+    lo, size = np.array([3.0, -7.0, 11.5]), 2.0
+    shape = S.sphere(0.3)
+    axes = [np.linspace(0, 1, n) - 0.5] * 3
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    udf = (shape.distance(pts) * size).reshape(n, n, n)
+    bounds = np.stack([lo, lo + size])
+    res = extract_mesh(udf, bounds, device="cpu")
+    centre = lo + size / 2
+    r = np.linalg.norm(res.vertices - centre, axis=1)
+    h = size / (n - 1)
+    assert np.abs(r - 0.3 * size).mean() < 0.05 * h
+
+
+def test_no_cut_keeps_both_layers() -> None:
+    n = 48
+    shape = S.sheet()
+    cut = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu")
+    both = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu", cut=False)
+    assert boundary_edge_count(both.faces) == 0  # the closed sausage
+    assert len(both.faces) > 1.7 * len(cut.faces)
+
+
+def test_field_callable_replaces_the_grid() -> None:
+    n = 40
+    shape = S.sphere(0.3)
+    h = 1.0 / (n - 1)
+
+    def udf(p: torch.Tensor) -> torch.Tensor:
+        return (p.norm(dim=1) - 0.3).abs()
+
+    res = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu", field=udf)
+    d = shape.distance(res.vertices) / h
+    assert d.mean() < MEAN_OUT
+    assert euler_characteristic(res.faces) == 2
+
+
+def test_progress_is_monotone_and_can_abort() -> None:
+    n = 32
+    udf = S.grid(S.sphere(0.3), n)
+    seen: list[float] = []
+    extract_mesh(udf, S.BOUNDS, device="cpu", progress=seen.append)
+    assert seen[-1] == 1.0 and all(b >= a for a, b in zip(seen, seen[1:], strict=False))
+
+    class Stop(Exception):
+        pass
+
+    def stop(f: float) -> None:
+        if f > 0.3:
+            raise Stop
+
+    with pytest.raises(Stop):
+        extract_mesh(udf, S.BOUNDS, device="cpu", progress=stop)
+
+
+def test_invalid_input() -> None:
+    good = S.grid(S.sphere(0.3), 16)
+    with pytest.raises(ValueError, match="n, n, n"):
+        extract_mesh(good[:, :, :8], S.BOUNDS)
+    with pytest.raises(ValueError, match="NaN"):
+        bad = good.copy()
+        bad[0, 0, 0] = np.nan
+        extract_mesh(bad, S.BOUNDS)
+    with pytest.raises(ValueError, match="unsigned"):
+        extract_mesh(good - 1.0, S.BOUNDS)
+    with pytest.raises(ValueError, match=r"\(2, 3\)"):
+        extract_mesh(good, np.zeros(6))
+    with pytest.raises(ValueError, match="exceed"):
+        extract_mesh(good, S.BOUNDS[::-1])
+    with pytest.raises(ValueError, match="cube"):
+        extract_mesh(good, np.array([[0, 0, 0], [1, 1, 2.0]]))
+    with pytest.raises(ValueError, match="iso"):
+        extract_mesh(good, S.BOUNDS, iso=0.0)
+    with pytest.raises(ValueError, match="device"):
+        extract_mesh(good, S.BOUNDS, device="tpu")
+    with pytest.raises(RuntimeError, match="nothing to extract"):
+        extract_mesh(np.full((16, 16, 16), 10.0), S.BOUNDS)
