@@ -149,11 +149,12 @@ def _print(rows: list[dict], title: str) -> None:
     print("| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for row in rows:
+        vals = [float(v) if isinstance(v, np.floating) else v for v in row.values()]
         cells = [
             f"{v:.4f}"
             if isinstance(v, float) and v < 100
             else (f"{v:.0f}" if isinstance(v, float) else str(v))
-            for v in row.values()
+            for v in vals
         ]
         print("| " + " | ".join(cells) + " |")
     if "net" in keys:

@@ -172,21 +172,24 @@ class LocalUDFNet(nn.Module):
         (b,) float
         """
         act = self.act
+        relu_ = torch.relu_  # in place: the activations are memory-bound on CPU
         vec = pn - qn[:, None, :]
         dist = vec.norm(dim=-1)  # (b, k)
         x = torch.cat([pn, vec, dist[..., None]], dim=-1)
-        h = act(self.point1(x))
-        h = act(self.point2(h))
+        h = relu_(self.point1(x))
+        h = relu_(self.point2(h))
         g = h.amax(dim=1)
-        h = act(self.point3(h) + self.point3_global(g)[:, None, :])
+        h = self.point3(h)
+        h += self.point3_global(g)[:, None, :]
+        h = relu_(h)
         g = h.amax(dim=1)  # (b, w)
         geo = [geometric_features(qn, pn)] if self.n_geo else []
         t = act(self.query1(torch.cat([qn, g, *geo], dim=-1)))
         t = act(self.query2(t))
         key = self.att_q(t) @ self.att_k.weight  # (b, w): W_k^T W_q t
-        scores = torch.einsum("bkw,bw->bk", h, key) / math.sqrt(h.shape[-1])
+        scores = torch.bmm(h, key[:, :, None])[..., 0] / math.sqrt(h.shape[-1])
         att = torch.softmax(scores, dim=1)
-        pooled = torch.einsum("bk,bkw->bw", att, h)
+        pooled = torch.bmm(att[:, None, :], h)[:, 0]
         a = self.att_v(pooled)
         near = torch.topk(dist, self.config.n_sorted, dim=1, largest=False, sorted=True).values
         z = self.head(torch.cat([a, g, t, near, *geo], dim=-1))
