@@ -46,8 +46,11 @@ class UDFPredictor:
         *,
         device: str | torch.device = "auto",
         chunk: int | None = None,
+        precision: str = "fp32",
         info: dict[str, Any] | None = None,
     ) -> None:
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         if chunk is not None and chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.device = resolve_device(device) if isinstance(device, str) else device
@@ -57,6 +60,7 @@ class UDFPredictor:
         if chunk is None:
             chunk = 16384 if self.device.type == "cuda" else 512
         self.chunk = chunk
+        self.precision = precision
         self.k = model.config.k
         self.info: dict[str, Any] = {
             "name": "untitled",
@@ -67,6 +71,7 @@ class UDFPredictor:
             **(info or {}),
             "device": str(self.device),
             "chunk": chunk,
+            "precision": precision,
             "k": self.k,
         }
 
@@ -101,7 +106,10 @@ class UDFPredictor:
             )
         m = q.shape[0]
         out = np.empty(m, dtype=np.float32)
-        with torch.inference_mode():
+        autocast = torch.autocast(
+            self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
+        )
+        with torch.inference_mode(), autocast:
             for start in range(0, m, self.chunk):
                 stop = min(start + self.chunk, m)
                 qt = torch.from_numpy(q[start:stop]).to(self.device)
@@ -117,7 +125,11 @@ class UDFPredictor:
 
 
 def load_predictor(
-    weights: str | Path | None = None, *, device: str = "auto", chunk: int | None = None
+    weights: str | Path | None = None,
+    *,
+    device: str = "auto",
+    chunk: int | None = None,
+    precision: str = "fp32",
 ) -> UDFPredictor:
     """The predictor for a weights file; ``None`` loads the shipped checkpoint.
 
@@ -130,6 +142,10 @@ def load_predictor(
         ``"auto"`` (CUDA when present, else CPU), ``"cpu"`` or ``"cuda[:i]"``.
     chunk : int
         Queries per forward pass; default 512 on CPU (cache-sized), 16384 on CUDA.
+    precision : {"fp32", "bf16"}
+        ``"bf16"`` runs the matrix products under bfloat16 autocast (faster on CPUs
+        with bf16 units; the normalisation and the geometric fits stay fp32).
+        Its accuracy cost is in ``benchmarks/bench_udf.py``.
     """
     path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
     model, meta = load_weights(path)
@@ -139,4 +155,4 @@ def load_predictor(
         "sha256": sha256(path),
         "trained": meta.get("meta", {}),
     }
-    return UDFPredictor(model, device=device, chunk=chunk, info=info)
+    return UDFPredictor(model, device=device, chunk=chunk, precision=precision, info=info)

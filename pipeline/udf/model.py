@@ -68,6 +68,11 @@ def geometric_features(qn: Tensor, pn: Tensor, *, local_sigma: float = 0.3) -> T
     -------
     (b, 12) float
     """
+    with torch.autocast(pn.device.type, enabled=False):  # eigh and solve need fp32
+        return _geometric_features(qn.float(), pn.float(), local_sigma)
+
+
+def _geometric_features(qn: Tensor, pn: Tensor, local_sigma: float) -> Tensor:
     eps = 1e-12
     b, k, _ = pn.shape
     c = pn.mean(dim=1)
