@@ -60,7 +60,7 @@ class Settings(BaseSettings):
     max_resolution: int = 512
     device: str = "auto"
     weights: str | None = None
-    metrics_max_points: int = 200_000
+    metrics_max_points: int = 50_000
     gt_metric_samples: int = 100_000
 
     @field_validator("api_keys", mode="before")

@@ -7,6 +7,7 @@ redelivered job overwrites the same objects and never adds a second copy.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import tempfile
@@ -21,31 +22,80 @@ from service.jobs import TERMINAL, Artifact, JobRecord, JobStore, now_iso
 log = logging.getLogger("geola.worker")
 
 
-class JobCancelled(Exception):
-    """Raised from the progress callback: the client asked to cancel."""
+class JobCancelled(BaseException):
+    """The client asked to cancel: raised from the progress callback or injected by the watchdog.
+
+    A BaseException (like KeyboardInterrupt) so that no ``except Exception`` in
+    the pipeline or a library turns a cancel into an ordinary failure.
+    """
 
 
-class LeaseLost(Exception):
-    """Raised from the progress callback: another worker took over this job."""
+class LeaseLost(BaseException):
+    """Another worker took over this job (our lease expired): stop without writing."""
+
+
+def _raise_in(thread_id: int, exc: type[BaseException] | None) -> None:
+    """Schedule ``exc`` in another thread (None clears a pending one)."""
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(
+        ctypes.c_ulong(thread_id), ctypes.py_object(exc) if exc is not None else None
+    )
 
 
 class _Heartbeat(threading.Thread):
-    """Keeps the run lease alive while the pipeline computes (which may not call back)."""
+    """Keeps the run lease alive, and stops the pipeline promptly on cancel.
 
-    def __init__(self, live, job_id: str, token: str, ttl: float) -> None:
+    The pipeline calls back between its steps, but one step may run for many
+    seconds (measured: 10 s inside extraction at resolution 256), so checking
+    the cancel flag only in the callback would not stop a job "within
+    seconds". While ``guard`` is on, this thread polls the flag every
+    ``poll`` s and raises JobCancelled inside the computing thread, which
+    takes effect at its next Python bytecode (after the current C call).
+    """
+
+    def __init__(self, live, job_id: str, token: str, ttl: float, *, poll: float = 0.25) -> None:
         super().__init__(daemon=True, name=f"heartbeat-{job_id}")
         self.live, self.job_id, self.token, self.ttl = live, job_id, token, ttl
+        self.poll = min(poll, ttl / 3)
+        self.target = threading.get_ident()  # the thread that runs the job
         self.stopped = threading.Event()
+        self.lock = threading.Lock()
+        self.guard = False
+        self.injected: type[BaseException] | None = None
         self.lost = False
 
     def run(self) -> None:
-        while not self.stopped.wait(self.ttl / 3):
+        next_refresh = time.monotonic() + self.ttl / 3
+        while not self.stopped.wait(self.poll):
             try:
-                if not self.live.refresh_run(self.job_id, self.token, ttl=self.ttl):
-                    self.lost = True
-                    return
+                if time.monotonic() >= next_refresh:
+                    next_refresh = time.monotonic() + self.ttl / 3
+                    if not self.live.refresh_run(self.job_id, self.token, ttl=self.ttl):
+                        self.lost = True
+                        self._inject(LeaseLost)
+                        return
+                if self.guard and self.injected is None and self.live.cancel_requested(self.job_id):
+                    self._inject(JobCancelled)
             except Exception:  # Redis blip: try again next beat
                 log.warning("heartbeat for %s failed", self.job_id, exc_info=True)
+
+    def _inject(self, exc: type[BaseException]) -> None:
+        with self.lock:
+            if self.guard and self.injected is None:
+                self.injected = exc
+                _raise_in(self.target, exc)
+
+    def __enter__(self) -> _Heartbeat:
+        with self.lock:
+            self.guard = True
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        with self.lock:
+            self.guard = False
+            if self.injected is not None:
+                _raise_in(self.target, None)  # not delivered yet: drop it
+        if self.injected is not None and exc_info[0] is None:
+            raise self.injected(self.job_id)  # cancelled just as the step finished
 
 
 class _Progress:
@@ -159,8 +209,9 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
         )
         progress = _Progress(store, live, rec, hb, settings.progress_write_interval_s)
         try:
-            cloud = read_points(src)
-            result = reconstruct(cloud, options, progress=progress)
+            with hb:  # the watchdog may interrupt only this block
+                cloud = read_points(src)
+                result = reconstruct(cloud, options, progress=progress)
         except JobCancelled:
             _finish(store, live, rec, "cancelled", error="cancelled while running")
             return "cancelled"

@@ -100,7 +100,7 @@ def test_cancel_before_and_during(env):
     stopped = time.monotonic()
     t.join()
     assert outcome == "cancelled" and "t" in stamps
-    assert stopped - stamps["t"] < 5.0
+    assert stopped - stamps["t"] < 3.0
     final = store.get("alpha", rec.id)
     assert final.state == "cancelled" and not final.artifacts
     assert store.storage.head(rec.prefix + "mesh.ply") is None
@@ -116,3 +116,32 @@ def test_failure_is_recorded(env, tmp_path):
     assert _run(env, rec) == "failed"
     final = store.get("alpha", rec.id)
     assert final.state == "failed" and "PointCloudError" in final.error and final.finished_at
+
+
+def test_watchdog_interrupts_a_step_without_callbacks(env):
+    """A cancel lands inside a long computation that never calls back, within a second."""
+    import numpy as np
+
+    from worker.runner import JobCancelled, _Heartbeat
+
+    _, _, live = env
+    job_id = new_job_id()
+    token = live.acquire_run(job_id, "w1", ttl=3)
+    hb = _Heartbeat(live, job_id, token, 3)
+    hb.start()
+    threading.Timer(0.5, live.request_cancel, args=(job_id,)).start()
+    t0 = time.monotonic()
+    with pytest.raises(JobCancelled):
+        with hb:
+            a = np.random.default_rng(0).random((200, 200))
+            while time.monotonic() - t0 < 20:  # numpy work, no callback
+                a = np.tanh(a @ a.T / 200)
+    assert time.monotonic() - t0 < 1.5
+    hb.stopped.set()
+    # outside the guarded block nothing is injected
+    hb2 = _Heartbeat(live, job_id, token, 3)
+    hb2.start()
+    time.sleep(0.6)
+    hb2.stopped.set()
+    assert hb2.injected is None
+    live.release_run(job_id, token)
