@@ -92,7 +92,11 @@ def _run(args: argparse.Namespace) -> int:
         cfg.validate()
         if args.report_only:
             rec = load_records(out / "records.json")
-            cfg.extra["not_run"] = rec.get("meta", {}).get("not_run", [])
+            meta = rec.get("meta", {})
+            # keep what the run recorded (machine, threads, commit, command)
+            for key in ("not_run", "machine", "git", "command"):
+                if key in meta:
+                    cfg.extra[key] = meta[key]
             write_report(
                 cfg,
                 rec["records"],

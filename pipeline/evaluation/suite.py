@@ -111,6 +111,39 @@ def _record(shape: str, variant: str, run: MethodRun, metrics: dict) -> dict:
     }
 
 
+def _git_head() -> str | None:
+    """The commit the run started from, with "+dirty" when the tree had changes."""
+    import subprocess
+
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (head + ("+dirty" if dirty else "")) or None
+
+
+def _models(records: list[dict]) -> list[str]:
+    """One line per UDF checkpoint seen in ours' runs (name, sha256, training step)."""
+    seen = {}
+    for r in records:
+        m = (r.get("info") or {}).get("model")
+        if isinstance(m, dict) and m.get("sha256"):
+            trained = m.get("trained") or {}
+            seen[m["sha256"]] = (
+                f"{m.get('name')} (sha256 {m['sha256'][:12]}, {m.get('params')} parameters, "
+                f"trained {trained.get('step', '?')} steps)"
+            )
+    return list(seen.values())
+
+
 def machine() -> dict:
     """Where the figures came from: CPU, cores, torch threads, GPU if any."""
     import os
@@ -149,6 +182,8 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
     out = Path(cfg.out)
     (out / "previews").mkdir(parents=True, exist_ok=True)
     files = find_shapes(cfg.meshes_dir, cfg.shapes)
+    cfg.extra.setdefault("git", _git_head())
+    cfg.extra.setdefault("machine", machine())
     t_start = time.perf_counter()
     scans = run_scans(cfg, out, log=log) if cfg.scans and cfg.scans_dir else []
     records: list[dict] = []
@@ -192,7 +227,7 @@ def _dump_partial(out: Path, cfg: SuiteConfig, records, floors, t_start, scans) 
     write_json(
         {
             "suite": cfg.name,
-            "command": cfg.command,
+            "meta": {"command": cfg.command, "resolution": cfg.resolution, **cfg.extra},
             "scans": scans,
             "partial": True,
             "elapsed_s": time.perf_counter() - t_start,
@@ -390,7 +425,10 @@ def _summary(meta, records, means, scans, methods, variants) -> str:
         f"Runtime: {meta['runtime_s'] / 60:.1f} min; grid resolution {meta['resolution']}; "
         f"{len(meta['shapes'])} shapes x {len(variants)} variants x {len(methods)} methods; "
         f"failures: {n_fail} of {len(records)} runs.  ",
-        f"Finished {meta['finished']}.",
+        f"Finished {meta['finished']}"
+        + (f" from commit {meta['git']}" if meta.get("git") else "")
+        + ".  ",
+        "UDF model: " + ("; ".join(_models(records)) or "–") + ".",
         "",
         *_not_run_lines(meta.get("not_run") or []),
         _legend(),
