@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import random
 import socket
 
 from celery.signals import worker_ready, worker_shutdown
@@ -40,10 +41,6 @@ def enqueue(tenant: str, job_id: str) -> None:
     bind=True,
     acks_late=True,
     reject_on_worker_lost=True,
-    autoretry_for=(TransientStorageError,),
-    retry_backoff=2,
-    retry_backoff_max=120,
-    retry_jitter=True,
     max_retries=_settings.storage_retries,
 )
 def reconstruct_job(self, tenant: str, job_id: str) -> str:
@@ -55,9 +52,32 @@ def reconstruct_job(self, tenant: str, job_id: str) -> str:
 
         return start_tiled(tenant, job_id)
     owner = f"{self.request.hostname or socket.gethostname()}:{os.getpid()}"
-    outcome = run_job(tenant, job_id, settings=_settings, store=store, live=live, owner=owner)
+    try:
+        outcome = run_job(tenant, job_id, settings=_settings, store=store, live=live, owner=owner)
+    except TransientStorageError as exc:
+        if self.request.retries >= self.max_retries:
+            _give_up(store, live, tenant, job_id, exc)
+            return "failed: storage"
+        delay = min(120.0, 2.0 * 2**self.request.retries) * random.uniform(0.75, 1.25)
+        log.warning("job %s: transient storage error, retry in %.0f s: %s", job_id, delay, exc)
+        raise self.retry(exc=exc, countdown=delay) from exc
     log.info("job %s: %s", job_id, outcome)
     return outcome
+
+
+def _give_up(store: JobStore, live: Live, tenant: str, job_id: str, exc: Exception) -> None:
+    """Out of retries: fail the job (else the reaper would requeue it for ever)."""
+    from service.jobs import now_iso
+
+    def change(r):
+        r.state, r.error, r.finished_at = "failed", f"storage unavailable: {exc}", now_iso()
+        return r
+
+    try:
+        store.update(tenant, job_id, change)
+    except Exception:
+        log.exception("job %s: could not record the failure", job_id)
+    live.forget_active(job_id)
 
 
 @celery_app.task(name=TASK_RECOVER)

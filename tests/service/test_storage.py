@@ -7,7 +7,8 @@ import secrets
 import httpx
 import pytest
 
-from service.storage import LocalStorage, NotFound, S3Storage, StorageError
+from service.stack import free_port
+from service.storage import LocalStorage, NotFound, S3Storage, StorageError, TransientStorageError
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -102,3 +103,17 @@ def test_presigned_get_and_multipart_on_s3(seaweed):
         assert r.status_code == 200, r.text
     assert s.complete_multipart("up/obj.bin", upload) == len(part1) + len(part2)
     assert s.get_bytes("up/obj.bin") == part1 + part2
+
+
+def test_unreachable_s3_is_transient():
+    """A closed port is the retryable kind of failure (the worker backs off and retries)."""
+    s = S3Storage(
+        bucket="nope",
+        endpoint_url=f"http://127.0.0.1:{free_port()}",
+        access_key="a",
+        secret_key="b",
+    )
+    with pytest.raises(TransientStorageError):
+        s.head("k")
+    with pytest.raises(TransientStorageError):
+        s.put_bytes("k", b"x")

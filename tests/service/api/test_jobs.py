@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from pipeline.io import read_points
 from tests.paths import MESHES, SCANS
 
 from .helpers import sampled_mesh, submit, wait_for
@@ -45,9 +46,10 @@ def test_scan_end_to_end(client):
     q = job["metrics"]
     assert q["mesh"]["faces"] == counts["faces"]
     d = q["input_to_mesh"]
-    # LAS points are in metres; a mesh from them lies within a few grid cells of the input
-    extent = np.ptp(np.array(q["mesh"]["bounds"]), axis=0).max()
-    assert 0 <= d["mean"] <= d["p95"] <= d["max"] and d["p95"] < 0.25 * extent
+    # the mesh lies within a few grid cells of the input (measured: p95 = 1.2 cells)
+    pts = read_points(SCANS / "laspy_simple.las").points
+    cell = np.ptp(pts, axis=0).max() / (64 - 1)
+    assert 0 <= d["mean"] <= d["p95"] <= d["max"] and d["p95"] < 3 * cell
     names = sorted(a["name"] for a in job["artifacts"] if a["kind"] in ("mesh", "report"))
     assert names == ["mesh.obj", "mesh.ply", "report.json"]
     for fmt in ("ply", "obj"):
@@ -72,7 +74,11 @@ def test_sampled_mesh_with_gt(client, tmp_path):
     assert job["state"] == "succeeded", job["error"]
     gt = job["metrics"]["gt"]
     assert set(gt) >= {"cd", "cd_l2", "f1_0.005", "f1_0.01", "nc", "failed"}
-    assert 0 <= gt["f1_0.01"] <= 1 and 0 <= gt["nc"] <= 1 and gt["cd"] > 0
+    # measured at resolution 64 (EVAL.md frame, 20k samples): CD 0.81, F1@0.01 0.73, NC 0.82;
+    # the bounds catch a broken frame or an empty mesh (CD inf, F1 0), not small regressions
+    assert not gt["failed"] and 0 < gt["cd"] < 2.0 and gt["f1_0.01"] > 0.4 and gt["nc"] > 0.6
+    d = job["metrics"]["input_to_mesh"]
+    assert d["p95"] < 3 * 5.25 / 63  # 3 grid cells of the shape's extent
 
 
 @pytest.mark.parametrize(
