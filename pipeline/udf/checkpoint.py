@@ -80,7 +80,8 @@ def load_weights(path: str | Path) -> tuple[LocalUDFNet, dict[str, Any]]:
         name, meta = blob["config"].get("name", path.stem), {"step": blob.get("step")}
     else:
         raise ValueError(f"{path}: not a geola UDF weights file (no 'format' or 'weights' key)")
-    cfg = {"geo_features": False, **cfg}  # files from before the option had none
+    # files from before these options had none of them
+    cfg = {"geo_features": False, "geo_skip": False, "out_beta": 1.0, **cfg}
     model = LocalUDFNet(ModelConfig.from_dict(cfg))
     model.load_state_dict({k: v.float() for k, v in state.items()})
     model.eval()

@@ -19,6 +19,10 @@ class ModelConfig:
     head: int = 128  # first hidden width of the head
     k: int = 128  # points per patch
     geo_features: bool = True  # detached PCA-plane / quadric-fit features for the head
+    geo_skip: bool = (
+        True  # linear skip from those features to the output, starting at the quadric fit
+    )
+    out_beta: float = 20.0  # Softplus sharpness (normalised units): near-zero UDFs stay reachable
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

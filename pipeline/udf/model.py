@@ -38,6 +38,7 @@ def normalise_patches(
 
 
 N_GEO = 12  # geometric features per patch (see geometric_features)
+QUADRIC_FEATURE = 9  # index of the quadric-fit distance among them
 
 
 @torch.no_grad()
@@ -69,7 +70,8 @@ def geometric_features(qn: Tensor, pn: Tensor, *, local_sigma: float = 0.3) -> T
     (b, 12) float
     """
     with torch.autocast(pn.device.type, enabled=False):  # eigh and solve need fp32
-        return _geometric_features(qn.float(), pn.float(), local_sigma)
+        dt = torch.float64 if pn.dtype == torch.float64 else torch.float32
+        return _geometric_features(qn.to(dt), pn.to(dt), local_sigma)
 
 
 def _geometric_features(qn: Tensor, pn: Tensor, local_sigma: float) -> Tensor:
@@ -130,7 +132,10 @@ class LocalUDFNet(nn.Module):
     what matters near q. The head sees the attention output, the pooled feature,
     the query token and the ``n_sorted`` smallest distances, and ends in Softplus.
     With ``geo_features`` the query token and the head also see
-    :func:`geometric_features` (plane and quadric fits, detached).
+    :func:`geometric_features` (plane and quadric fits, detached); with
+    ``geo_skip`` a linear skip from them, initialised to the quadric-fit distance,
+    is added before the (sharp, ``out_beta``) Softplus, so the network starts as
+    the geometric estimator and learns where and how much to correct it.
     The attention keys and values are folded into the pooled vector
     (``s_i = (W_k^T W_q t) . h_i``, ``v = W_v sum_i a_i h_i``), so they cost O(w) per
     point instead of O(w^2).
@@ -160,7 +165,17 @@ class LocalUDFNet(nn.Module):
             nn.ReLU(),
             nn.Linear(cfg.head // 2, 1),
         )
-        self.out = nn.Softplus()
+        if cfg.geo_skip and not cfg.geo_features:
+            raise ValueError("geo_skip needs geo_features")
+        self.skip = nn.Linear(N_GEO, 1) if cfg.geo_skip else None
+        if self.skip is not None:  # start from the quadric-fit distance, learn the correction
+            with torch.no_grad():
+                self.skip.weight.zero_()
+                self.skip.weight[0, QUADRIC_FEATURE] = 1.0
+                self.skip.bias.zero_()
+                self.head[-1].weight.mul_(0.1)
+                self.head[-1].bias.zero_()
+        self.out = nn.Softplus(beta=cfg.out_beta)
 
     def forward(self, qn: Tensor, pn: Tensor) -> Tensor:
         """UDF in normalised units.
@@ -198,6 +213,8 @@ class LocalUDFNet(nn.Module):
         a = self.att_v(pooled)
         near = torch.topk(dist, self.config.n_sorted, dim=1, largest=False, sorted=True).values
         z = self.head(torch.cat([a, g, t, near, *geo], dim=-1))
+        if self.skip is not None:
+            z = z + self.skip(geo[0])
         return self.out(z[:, 0])
 
 
@@ -226,5 +243,6 @@ def flops_per_query(config: ModelConfig) -> int:
         + (3 * w + ns + ng) * hd
         + hd * (hd // 2)
         + hd // 2
+        + (ng if config.geo_skip else 0)
     )
     return 2 * (k * per_point + per_patch)

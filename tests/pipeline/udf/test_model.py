@@ -64,7 +64,8 @@ def test_permutation_invariance(model, data):
     with torch.no_grad():
         a = model(*normalise_patches(q, p)[:2])
         b = model(*normalise_patches(q, p2)[:2])
-    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=1e-7)
+    # float32 sums in another order (covariance, eigh): ~1e-5 of the patch size at worst
+    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=2e-5)
 
 
 def test_output_depends_on_the_points(model, data):
@@ -131,3 +132,19 @@ def test_geometric_features_exact_on_a_plane_and_rotation_invariant():
         torch.einsum("bij,bj->bi", rot, q), torch.einsum("bij,bkj->bki", rot, p)
     )
     torch.testing.assert_close(f2, f, atol=1e-6, rtol=1e-6)
+
+
+def test_geo_skip_starts_at_the_quadric_fit():
+    """Untrained, the residual model is the quadric estimator (then learns the correction)."""
+    from pipeline.udf.model import QUADRIC_FEATURE, geometric_features
+
+    torch.manual_seed(0)
+    m = LocalUDFNet().eval()
+    d = generate(64, seed=8, family="smooth")
+    qn, pn, _ = normalise_patches(torch.from_numpy(d.queries), torch.from_numpy(d.patches))
+    with torch.no_grad():
+        out = m(qn, pn)
+        quad = geometric_features(qn, pn)[:, QUADRIC_FEATURE]
+    assert (out - quad).abs().mean() < 0.1 * quad.mean() + 0.05
+    with pytest.raises(ValueError, match="geo_skip"):
+        LocalUDFNet(ModelConfig(geo_features=False, geo_skip=True))
