@@ -33,3 +33,13 @@ def test_visibility_timeout_must_exceed_job_limit():
 def test_changethis_secret_refused():
     with pytest.raises(ValidationError, match="changethis"):
         Settings(storage_backend="s3", s3_access_key="changethis", s3_secret_key="x")
+
+
+def test_every_setting_is_documented():
+    from tests.paths import REPO
+
+    doc = (REPO / "docs" / "service.md").read_text()
+    missing = [
+        f"GEOLA_{n.upper()}" for n in Settings.model_fields if f"GEOLA_{n.upper()}" not in doc
+    ]
+    assert not missing, f"document in docs/service.md: {missing}"
