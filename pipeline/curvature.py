@@ -81,7 +81,7 @@ def neighbourhood_variation(
         ids = neighbours.index[sl][row, col]
         # centre on each query's nearest point: small numbers, no cancellation below
         ref = pts[neighbours.index[sl][:, 0].clip(max=len(pts) - 1)]
-        p = pts[ids] - ref[row]
+        p = np.take(pts, ids, axis=0) - np.take(ref, row, axis=0)
         n = len(cnt)
         s1 = np.stack([np.bincount(row, p[:, i], minlength=n) for i in range(3)], axis=1)
         s2 = np.empty((n, 3, 3))

@@ -112,21 +112,36 @@ def build_patches(
         return np.zeros((m, k, 3), dtype=np.float32), counts
     rows = np.flatnonzero(ok) if not ok.all() else np.arange(m)
     g = int(counts.max())  # the patch points are a prefix of the sorted lists
-    index = neighbours.index[rows, :g]
     c = counts[rows]
-    cols, cen = resample_columns(c, k=k, duplicate=dup[rows], rng=rng)
+    d = dup[rows]
+    nr = len(rows)
+    # slot j of a centroid-padded patch holds list column j (j < count) or the
+    # centroid: that is the list itself, padded, with no gather; only duplicated
+    # and oversized patches need a column gather (resample_columns)
+    index = neighbours.index[rows, : min(g, k)]
+    if index.shape[1] < k:
+        index = np.pad(index, ((0, 0), (0, k - index.shape[1])))
+    slot = np.arange(k, dtype=np.int32)[None, :]
     pts = np.asarray(points, dtype=np.float32)
-    ids = np.take_along_axis(index, cols, axis=1).astype(np.int64)
+    n_pts = len(pts)
+    cen = (~d[:, None]) & (slot >= c[:, None])
+    ids = np.where(cen, n_pts + np.arange(nr, dtype=np.int32)[:, None], index)
+    special = np.flatnonzero(d | (c > k))
+    if len(special):
+        cols, scen = resample_columns(c[special], k=k, duplicate=d[special], rng=rng)
+        lists = neighbours.index[rows[special], :g]
+        ids[special] = np.take_along_axis(lists, cols, axis=1)
+        cen[special] = scen
     if cen.any():
-        # centroids of the patches' own points (columns < count), appended to the point
-        # table so that one gather builds every patch (no full-size np.where pass)
-        within = np.arange(g)[None, :] < c[:, None]
-        safe = np.where(within, index, 0)
-        centre = np.einsum("mg,mgi->mi", within.astype(np.float32), pts[safe])
-        centre /= c[:, None].astype(np.float32)
+        # centroids of the patches' own points (columns < count), appended to the
+        # point table so that one gather builds every patch
+        gc = min(g, k)
+        within = np.arange(gc)[None, :] < np.minimum(c, gc)[:, None]
+        safe = np.where(within, index[:, :gc], 0)
+        centre = np.einsum("mg,mgi->mi", within.astype(np.float32), np.take(pts, safe, axis=0))
+        centre /= np.minimum(c, gc)[:, None].astype(np.float32)
         pts = np.concatenate([pts, centre])
-        ids = np.where(cen, len(points) + np.arange(len(rows))[:, None], ids)
-    patch = pts[ids]
+    patch = np.take(pts, ids, axis=0)
     if len(rows) == m:
         return patch, counts
     out = np.zeros((m, k, 3), dtype=np.float32)

@@ -1,0 +1,183 @@
+"""reconstruct(): wiring with stand-ins (fast), then end to end with the real
+network and extractor on a sampled sphere and an open sheet read from files.
+
+The stand-ins are the exact UDF of the cloud (distance to the nearest patch point)
+and marching cubes; they check counts, modes, frames, progress and abort without
+depending on how well the network is trained. The end-to-end checks use the
+shipped network and DCUDF and bound the Chamfer distance (EVAL.md).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import Delaunay
+
+import pipeline.reconstruct as R
+from pipeline.io import PointCloud, PointCloudError
+from pipeline.metrics import mesh_metrics, sample_surface
+
+RES = 64  # test resolution: r0 = 0.072, h = 0.019 (unit cube)
+
+
+class NearestPoint:
+    """UDF = distance from the query to the nearest point of its patch."""
+
+    k = 128
+    info = {"name": "nearest-point stand-in"}
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict(self, queries, patches, *, progress=None):
+        self.calls += len(queries)
+        d = np.linalg.norm(patches - queries[:, None, :], axis=2).min(axis=1)
+        if progress is not None:
+            progress(1.0)
+        return d.astype(np.float32)
+
+
+def marching_cubes(udf, bounds, *, iso=None, cut=True, device="auto", progress=None, **_):
+    from skimage.measure import marching_cubes as mc
+
+    n = udf.shape[0]
+    h = (bounds[1, 0] - bounds[0, 0]) / (n - 1)
+    v, f, _, _ = mc(np.minimum(udf, 1.0), level=(iso or 1.2) * h, spacing=(h, h, h))
+    if progress is not None:
+        progress(1.0)
+    return SimpleNamespace(vertices=v + bounds[0], faces=f.astype(np.int64), timings={}, info={})
+
+
+@pytest.fixture
+def standins(monkeypatch):
+    net = NearestPoint()
+    monkeypatch.setattr(R, "_load_predictor", lambda weights, device: net)
+    monkeypatch.setattr(R, "_extract", marching_cubes)
+    return net
+
+
+def sphere(n: int, *, seed: int = 0, centre=(0.0, 0.0, 0.0), radius=0.5):
+    gt = trimesh.creation.icosphere(4, radius=radius)
+    gt.apply_translation(centre)
+    pts, _ = sample_surface(gt.vertices, gt.faces, n, seed=seed)
+    return gt, pts
+
+
+def sheet(n: int, *, seed: int = 0):
+    """An open, gently curved square sheet (boundary on all four sides)."""
+    x, y = np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 41))
+    z = 0.12 * np.sin(3 * x) * np.cos(2 * y)
+    xy = np.c_[x.ravel(), y.ravel()]
+    gt = trimesh.Trimesh(np.c_[xy, z.ravel()], Delaunay(xy).simplices, process=False)
+    pts, _ = sample_surface(gt.vertices, gt.faces, n, seed=seed)
+    return gt, pts
+
+
+def test_adaptive_vs_baseline_counts(standins):
+    _, pts = sphere(6000)
+    pc = PointCloud.from_array(pts)
+    a = R.reconstruct(pc, R.ReconstructOptions(resolution=RES, refine_threshold=None))
+    b = R.reconstruct(pc, R.ReconstructOptions(mode="baseline", resolution=RES))
+    ca, cb = a.report["counts"], b.report["counts"]
+    assert cb["queries_filled"] == 0 and ca["queries_filled"] > 0
+    # the coarse lattice holds ~1/8 of the fine near-surface sites
+    assert 0.08 < ca["queries_evaluated"] / cb["queries_evaluated"] < 0.2
+    assert standins.calls == ca["queries_evaluated"] + cb["queries_evaluated"]
+    for res in (a, b):
+        assert set(res.report["timings"]) >= {"read", "patch", "udf", "extract", "total"}
+        r = np.linalg.norm(res.vertices, axis=1)
+        assert abs(np.median(r) - 0.5) < 0.02  # the iso-surface hugs the sphere
+
+
+def test_refinement_adds_sites_where_sigma_is_high(standins):
+    gt = trimesh.creation.box(extents=(0.8, 0.8, 0.8))
+    pts, _ = sample_surface(gt.vertices, gt.faces, 8000, seed=0)
+    pc = PointCloud.from_array(pts)
+    off = R.reconstruct(pc, R.ReconstructOptions(resolution=RES, refine_threshold=None))
+    on = R.reconstruct(pc, R.ReconstructOptions(resolution=RES, refine_threshold=0.05))
+    st = on.report["stages"]
+    assert st["refined_parents"] > 0 and st["refinement_sites"] > st["refined_parents"]
+    assert st["refinement_sites"] <= 26 * st["refined_parents"]
+    added = on.report["counts"]["queries_evaluated"] - off.report["counts"]["queries_evaluated"]
+    assert 0 < added <= st["refinement_sites"]
+    pcts = st["sigma_percentiles"]
+    assert pcts["p10"] <= pcts["p40"] <= pcts["p60"] <= pcts["p90"]
+
+
+def test_output_in_input_frame_with_offset(standins):
+    _, pts = sphere(5000, centre=(3.0, -2.0, 1.0), radius=2.0)
+    big = pts + np.array([512_000.0, 5_400_000.0, 300.0])
+    pc = PointCloud.from_array(big)
+    assert pc.offset[1] > 5e6
+    res = R.reconstruct(pc, R.ReconstructOptions(resolution=RES))
+    centre = np.array([512_003.0, 5_399_998.0, 301.0])
+    r = np.linalg.norm(res.vertices - centre, axis=1)
+    assert abs(np.median(r) - 2.0) < 0.08
+
+
+def test_progress_is_monotone_and_abort_propagates(standins, tmp_path):
+    _, pts = sphere(4000)
+    seen = []
+    R.reconstruct(
+        PointCloud.from_array(pts),
+        R.ReconstructOptions(resolution=32),
+        progress=lambda s, f: seen.append((s, f)),
+    )
+    fr = [f for _, f in seen]
+    assert fr == sorted(fr) and fr[-1] == 1.0
+    assert {s for s, _ in seen} >= {"read", "patch", "udf", "extract", "done"}
+
+    class Cancel(Exception):
+        pass
+
+    def abort(stage, frac):
+        if stage == "udf":
+            raise Cancel
+
+    with pytest.raises(Cancel):
+        R.reconstruct(
+            PointCloud.from_array(pts), R.ReconstructOptions(resolution=32), progress=abort
+        )
+
+
+def test_bad_inputs(standins, tmp_path):
+    with pytest.raises(ValueError, match="mode"):
+        R.reconstruct(
+            PointCloud.from_array(np.zeros((20, 3)) + np.arange(20)[:, None]),
+            R.ReconstructOptions(mode="fast"),
+        )
+    with pytest.raises(PointCloudError, match="at least"):
+        R.reconstruct(PointCloud.from_array(np.random.default_rng(0).normal(size=(5, 3))))
+    with pytest.raises(ValueError, match="even"):
+        R.ReconstructOptions(resolution=63).validate()
+    sparse = np.random.default_rng(1).uniform(-1, 1, (30, 3))
+    with pytest.raises(R.ReconstructionError, match="sparse"):
+        R.reconstruct(PointCloud.from_array(sparse), R.ReconstructOptions(resolution=128))
+
+
+# ----------------------------------------------------------------- end to end (real parts)
+
+#: CD x100 (EVAL.md, L1, both directions) bound at resolution 64: the fine spacing is
+#: h = 0.019, so 2.0 means a mean two-way error under ~1.1 h. Measured with the first
+#: shipped checkpoint: sphere ~1.1, sheet ~1.2 (docs/pipeline.md).
+CD_BOUND = 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape,suffix", [("sphere", ".ply"), ("sheet", ".xyz")])
+def test_end_to_end_from_files(tmp_path, shape, suffix):
+    gt, pts = (sphere if shape == "sphere" else sheet)(8000)
+    path = tmp_path / f"{shape}{suffix}"
+    if suffix == ".ply":
+        path.write_bytes(trimesh.PointCloud(pts).export(file_type="ply"))
+    else:
+        np.savetxt(path, pts)
+    res = R.reconstruct(path, R.ReconstructOptions(resolution=RES, device="cpu"))
+    m = mesh_metrics(trimesh.Trimesh(res.vertices, res.faces, process=False), gt, n_samples=20_000)
+    assert not m["failed"]
+    assert m["cd"] < CD_BOUND, m
+    assert res.report["model"]["name"]
+    assert res.report["counts"]["faces"] == len(res.faces) > 500
