@@ -132,14 +132,18 @@ def build_patches(
         lists = neighbours.index[rows[special], :g]
         ids[special] = np.take_along_axis(lists, cols, axis=1)
         cen[special] = scen
-    if cen.any():
-        # centroids of the patches' own points (columns < count), appended to the
-        # point table so that one gather builds every patch
+    crow = np.flatnonzero(cen.any(axis=1))
+    if len(crow):
+        # centroids of the patches' own points (columns < count), summed over the
+        # (row, column) pairs inside each patch only, appended to the point table so
+        # that one gather builds every patch
         gc = min(g, k)
-        within = np.arange(gc)[None, :] < np.minimum(c, gc)[:, None]
-        safe = np.where(within, index[:, :gc], 0)
-        centre = np.einsum("mg,mgi->mi", within.astype(np.float32), np.take(pts, safe, axis=0))
-        centre /= np.minimum(c, gc)[:, None].astype(np.float32)
+        cc = np.minimum(c[crow], gc)
+        rr, col = np.nonzero(np.arange(gc)[None, :] < cc[:, None])
+        p = np.take(pts, index[crow, :gc][rr, col], axis=0)
+        centre = np.zeros((nr, 3), dtype=np.float32)
+        for i in range(3):
+            centre[crow, i] = np.bincount(rr, p[:, i], minlength=len(crow)) / cc
         pts = np.concatenate([pts, centre])
     patch = np.take(pts, ids, axis=0)
     if len(rows) == m:
