@@ -366,7 +366,9 @@ def reconstruct(
     patch_time = time.perf_counter() - t_patch
     prog("patch", 1.0)
 
+    t = time.perf_counter()
     predictor = _load_predictor(o.weights, o.device)
+    q.seconds["load_model"] = time.perf_counter() - t  # cached after the first call
     k = int(predictor.k)
     rng = np.random.default_rng(o.seed)
 
