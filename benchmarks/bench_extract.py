@@ -8,6 +8,9 @@ the rest set to the far value 10, and cached under .cache/extract/.
     .venv/bin/python benchmarks/bench_extract.py                # 128 and 256, truck
     .venv/bin/python benchmarks/bench_extract.py --sizes 128 --mesh fandisk.obj
     .venv/bin/python benchmarks/bench_extract.py --threads 2 --device auto
+
+Wall times on a shared machine are noisy; "total CPU s" (process time) is the
+check: with one thread and an idle core it is the wall time to expect.
 """
 
 from __future__ import annotations
@@ -92,7 +95,7 @@ def main() -> None:
     )
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--mesh", default="libigl_truck.obj")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="auto")
     ap.add_argument(
         "--iterations", type=int, default=None, help="override ShrinkSchedule.iterations"
@@ -109,9 +112,9 @@ def main() -> None:
         kw = {}
         if args.iterations is not None:
             kw["schedule"] = ShrinkSchedule(iterations=args.iterations)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = extract_mesh(grid, bounds, device=args.device, **kw)
-        total = time.perf_counter() - t
+        total, cpu = time.perf_counter() - t, time.process_time() - c
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(
             o3d.core.Tensor(mesh.vertices.astype(np.float32)),
@@ -127,6 +130,7 @@ def main() -> None:
                 len(res.faces),
                 *(res.timings[k] for k in ("cover", "optimise", "cut", "cleanup")),
                 total,
+                cpu,
                 float(d.mean()),
                 float(np.percentile(d, 95)),
                 comps,
@@ -135,7 +139,7 @@ def main() -> None:
             )
         )
     print(f"# mesh {args.mesh}, torch threads {args.threads}, distances in grid spacings h")
-    head = "| n | device | cover V | out F | cover s | optimise s | cut s | cleanup s | total s | mean d/h | p95 d/h | comps | non-manifold e | boundary e |"
+    head = "| n | device | cover V | out F | cover s | optimise s | cut s | cleanup s | total s | total CPU s | mean d/h | p95 d/h | comps | non-manifold e | boundary e |"
     print(head)
     print(
         "|" + "---|" * head.count("|")[:-1]
@@ -145,7 +149,7 @@ def main() -> None:
     for r in rows:
         print(
             f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.2f} | {r[7]:.2f} | "
-            f"{r[8]:.2f} | {r[9]:.4f} | {r[10]:.3f} | {r[11]} | {r[12]} | {r[13]} |"
+            f"{r[8]:.2f} | {r[9]:.2f} | {r[10]:.4f} | {r[11]:.3f} | {r[12]} | {r[13]} | {r[14]} |"
         )
 
 

@@ -82,7 +82,8 @@ def one_layer(
     cen = tri.mean(1)
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    comp = face_components(faces)
+    pairs_all, edge_ids = face_adjacency(faces)
+    comp = face_components(faces, pairs_all)
     n_comp = int(comp.max()) + 1
     rep.components = n_comp
     partner = _partners(cen, nrm, s.partner_distance)
@@ -93,15 +94,22 @@ def one_layer(
         (np.ones(valid.sum()), (comp[valid], pcomp[valid])), shape=(n_comp, n_comp)
     ).tocsr()
     size = np.bincount(comp, minlength=n_comp)
-    pairs_all, edge_ids = face_adjacency(faces)
     kept_comp = np.zeros(n_comp, dtype=bool)
+    local = np.full(nf, -1, dtype=np.int64)  # face -> index within its component
     rng = np.random.default_rng(s.seed)
+    # faces and arcs grouped by component (no per-component scan of all faces)
+    face_order = np.argsort(comp, kind="stable")
+    face_start = np.r_[0, np.cumsum(size)]
+    pair_comp = comp[pairs_all[:, 0]]
+    pair_order = np.argsort(pair_comp, kind="stable")
+    pair_start = np.r_[0, np.cumsum(np.bincount(pair_comp, minlength=n_comp))]
     for c in np.argsort(-size, kind="stable"):
+        fidx = face_order[face_start[c] : face_start[c + 1]]
         row = counts.getrow(c)
         if row.nnz == 0 or row.sum() < 0.2 * size[c]:
             rep.unpaired += 1  # no twin found: keep as it is
             kept_comp[c] = True
-            keep[comp == c] = True
+            keep[fidx] = True
             continue
         major = int(row.indices[np.argmax(row.data)])
         if major != c:
@@ -109,14 +117,13 @@ def one_layer(
                 rep.shell_pairs += 1
                 continue  # the twin shell is kept
             kept_comp[c] = True
-            keep[comp == c] = True
+            keep[fidx] = True
             continue
         rep.sausages += 1
         kept_comp[c] = True
-        fidx = np.nonzero(comp == c)[0]
-        sel = comp[pairs_all[:, 0]] == c
+        sel = pair_order[pair_start[c] : pair_start[c + 1]]
         side, imb, tries = _cut_component(
-            fidx, pairs_all[sel], edge_ids[sel], vertices, faces, nrm, partner, s, rng
+            fidx, pairs_all[sel], edge_ids[sel], vertices, faces, nrm, partner, s, rng, local
         )
         rep.imbalance.append(imb)
         rep.retries += tries
@@ -148,11 +155,30 @@ def _cut_component(
     partner: np.ndarray,
     s: CutSettings,
     rng: np.random.Generator,
+    local: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, int]:
     """Min-cut one sausage into its two layers; returns the source side (local mask)."""
     n = len(fidx)
-    local = np.full(len(faces), -1, dtype=np.int64)
+    local = np.full(len(faces), -1, dtype=np.int64) if local is None else local
     local[fidx] = np.arange(n)
+    try:
+        return _cut_layers(fidx, pairs, local, vertices, faces, nrm, partner, s, rng)
+    finally:
+        local[fidx] = -1
+
+
+def _cut_layers(
+    fidx: np.ndarray,
+    pairs: np.ndarray,
+    local: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    nrm: np.ndarray,
+    partner: np.ndarray,
+    s: CutSettings,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, float, int]:
+    n = len(fidx)
     a, b = local[pairs[:, 0]], local[pairs[:, 1]]
     cos = (nrm[pairs[:, 0]] * nrm[pairs[:, 1]]).sum(1)
     # shared edge length
@@ -237,37 +263,38 @@ def peel_flaps(
     keep : (f,) bool
     """
     keep = np.ones(len(faces), dtype=bool)
+    if len(faces) == 0:
+        return keep
+    # connectivity once; each pass only updates the kept-face mask
+    _, eoc, _ = face_edges(faces)
+    pairs, _ = face_adjacency(faces, eoc)
+    m = len(faces)
+    adj = sparse.coo_matrix(
+        (
+            np.ones(2 * len(pairs)),
+            (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]]),
+        ),
+        shape=(m, m),
+    ).tocsr()
+    tri = vertices[faces]
+    an = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted normal
+    area2 = 2 * np.linalg.norm(an, axis=1)
+    longest = np.max(
+        [np.sum((tri[:, a] - tri[:, b]) ** 2, axis=1) for a, b in ((0, 1), (1, 2), (2, 0))], axis=0
+    )
+    sliver = area2 < sliver_ratio * np.maximum(longest, 1e-30)
+    n_edges = int(eoc.max()) + 1
     for _ in range(passes):
-        idx = np.nonzero(keep)[0]
-        sub = faces[idx]
-        if len(sub) == 0:
+        counts = np.bincount(eoc[keep].ravel(), minlength=n_edges)
+        on_boundary = keep & (counts[eoc] == 1).any(1)
+        if not on_boundary.any():
             break
-        tri = vertices[sub]
-        an = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted normal
-        pairs, _ = face_adjacency(sub)
-        m = len(sub)
-        adj = sparse.coo_matrix(
-            (
-                np.ones(2 * len(pairs)),
-                (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]]),
-            ),
-            shape=(m, m),
-        ).tocsr()
-        avg = an.copy()
+        avg = an * keep[:, None]
         for _ in range(rings):
-            avg = avg + adj @ avg
-        _, eoc, counts = face_edges(sub)
-        on_boundary = (counts[eoc] == 1).any(1)
-        longest = np.max(
-            [np.sum((tri[:, a] - tri[:, b]) ** 2, axis=1) for a, b in ((0, 1), (1, 2), (2, 0))],
-            axis=0,
-        )
-        sliver = 2 * np.linalg.norm(an, axis=1) < sliver_ratio * np.maximum(longest, 1e-30)
-        cos = (an * avg).sum(1) / np.maximum(
-            np.linalg.norm(an, axis=1) * np.linalg.norm(avg, axis=1), 1e-30
-        )
+            avg = avg + (adj @ avg) * keep[:, None]
+        cos = (an * avg).sum(1) / np.maximum(area2 / 2 * np.linalg.norm(avg, axis=1), 1e-30)
         flap = on_boundary & ((cos < min_cos) | sliver)
         if not flap.any():
             break
-        keep[idx[flap]] = False
+        keep[flap] = False
     return keep

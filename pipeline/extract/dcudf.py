@@ -119,12 +119,15 @@ def extract_mesh(
     dev = resolve_device(device)
     schedule = schedule or ShrinkSchedule()
     timings: dict[str, float] = {}
+    cpu: dict[str, float] = {}  # process CPU seconds per step: a check on noisy wall times
     report = _Progress(progress)
+    c0 = time.process_time()
 
     t0 = time.perf_counter()
-    vol = cap_far_values(vol / h, cap=iso + 3.0)
+    vol = cap_far_values(vol / np.float32(h), cap=iso + 3.0, inplace=True)
     verts, faces = double_cover(vol, iso)
     timings["cover"] = time.perf_counter() - t0
+    cpu["cover"], c0 = time.process_time() - c0, time.process_time()
     report(0.05)
 
     t0 = time.perf_counter()
@@ -139,6 +142,7 @@ def extract_mesh(
         verts, faces, fld, schedule=schedule, device=dev, progress=lambda f: report(0.05 + 0.8 * f)
     )
     timings["optimise"] = time.perf_counter() - t0
+    cpu["optimise"], c0 = time.process_time() - c0, time.process_time()
 
     t0 = time.perf_counter()
     info: dict = {
@@ -163,12 +167,14 @@ def extract_mesh(
             cut_retries=rep.retries,
         )
     timings["cut"] = time.perf_counter() - t0
+    cpu["cut"], c0 = time.process_time() - c0, time.process_time()
     report(0.95)
 
     t0 = time.perf_counter()
     x, faces = _cleanup(x, faces, min_component=min_component)
     timings["cleanup"] = time.perf_counter() - t0
-    info.update(vertices=len(x), faces=len(faces))
+    cpu["cleanup"] = time.process_time() - c0
+    info.update(vertices=len(x), faces=len(faces), cpu_seconds=cpu)
     report(1.0)
     return ExtractResult(vertices=lo + x * h, faces=faces, timings=timings, info=info)
 

@@ -33,16 +33,17 @@ def resolve_device(device: str) -> torch.device:
     raise ValueError(f"unknown device {device!r}: use 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
 
-def cap_far_values(vol: np.ndarray, *, cap: float) -> np.ndarray:
+def cap_far_values(vol: np.ndarray, *, cap: float, inplace: bool = False) -> np.ndarray:
     """Cap a UDF grid (grid-index units) at ``cap``, repairing far-marked sites near the surface.
 
     Sites above ``cap`` are either truly far or "not evaluated" markers (e.g. 10)
     that may sit right next to the evaluated band. Left as they are, a marker
-    two cells from the surface would pull the B-spline of d^2 there far off. A
+    two cells from the surface would pull the interpolated d^2 there far off. A
     UDF is 1-Lipschitz, so min(neighbour + 1) over the six axis neighbours is an
-    upper bound of the true distance; relaxing only the above-cap sites with it
-    (``ceil(cap)`` sweeps) and then capping gives every site a value that is
-    exact where evaluated, a safe bound next to the band, and ``cap`` beyond.
+    upper bound of the true distance: far sites are relaxed with it, outwards
+    from the sites below ``cap - 1`` (only those can lower a far site below the
+    cap), for ``ceil(cap)`` sweeps, and everything is then capped. Evaluated
+    sites are left exact; the work is proportional to the band, not the volume.
 
     Parameters
     ----------
@@ -50,42 +51,55 @@ def cap_far_values(vol: np.ndarray, *, cap: float) -> np.ndarray:
         UDF / h.
     cap : float
         Largest value kept (a few cells above the cover's iso-value).
+    inplace : bool
+        Work in ``vol`` itself when it is a C-contiguous float32 array.
 
     Returns
     -------
     (n, n, n) float32
     """
-    u = np.array(vol, dtype=np.float32)
-    far = u > cap
-    if not far.any():
-        return u
-    # only the box around the sites that matter needs relaxing
-    near = np.nonzero(~far)
-    if len(near[0]) == 0:
-        return np.full_like(u, cap)
-    m = int(math.ceil(cap)) + 1
-    lo = [max(int(a.min()) - m, 0) for a in near]
-    hi = [min(int(a.max()) + m + 1, s) for a, s in zip(near, u.shape, strict=True)]
-    box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]), slice(lo[2], hi[2]))
-    sub = u[box]
-    fsub = far[box]
+    u = np.array(vol, dtype=np.float32, order="C", copy=None if inplace else True)
+    shape = u.shape
+    flat = u.reshape(-1)
+    far0 = flat > cap  # the marked or truly far sites: the only ones that may change
+    frontier = np.flatnonzero(flat < cap - 1.0)
+    steps = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
     for _ in range(int(math.ceil(cap))):
-        best = sub.copy()
-        for axis in range(3):
-            n = sub.shape[axis]
-            if n < 2:
-                continue
-            a = [slice(None)] * 3
-            b = [slice(None)] * 3
-            a[axis], b[axis] = slice(1, None), slice(0, n - 1)
-            np.minimum(best[tuple(a)], sub[tuple(b)] + 1.0, out=best[tuple(a)])
-            np.minimum(best[tuple(b)], sub[tuple(a)] + 1.0, out=best[tuple(b)])
-        changed = fsub & (best < sub)
-        if not changed.any():
+        if len(frontier) == 0 or not far0.any():
             break
-        sub[changed] = best[changed]
-    np.minimum(u, cap, out=u)
+        nb, ok = _neighbours(frontier, shape, steps)
+        cand = np.unique(nb[ok & far0[np.where(ok, nb, 0)]])
+        if len(cand) == 0:
+            break
+        cn, cok = _neighbours(cand, shape, steps)
+        best = np.where(cok, flat[np.where(cok, cn, 0)] + 1.0, np.inf).min(1)
+        better = best < flat[cand]
+        cand, best = cand[better], best[better]
+        flat[cand] = best
+        frontier = cand[best < cap - 1.0]
+    np.minimum(flat, cap, out=flat)
     return u
+
+
+def _neighbours(
+    idx: np.ndarray, shape: tuple[int, ...], steps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the six axis neighbours of flat sites ``idx``, with an in-grid mask.
+
+    Returns
+    -------
+    nb : (m, 6) int64
+    ok : (m, 6) bool
+    """
+    ijk = np.stack(np.unravel_index(idx, shape), 1)
+    nb = np.empty((len(idx), 6), dtype=np.int64)
+    ok = np.empty((len(idx), 6), dtype=bool)
+    for axis in range(3):
+        nb[:, 2 * axis] = idx - steps[axis]
+        ok[:, 2 * axis] = ijk[:, axis] > 0
+        nb[:, 2 * axis + 1] = idx + steps[axis]
+        ok[:, 2 * axis + 1] = ijk[:, axis] < shape[axis] - 1
+    return nb, ok
 
 
 class CallableField:

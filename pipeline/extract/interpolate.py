@@ -51,18 +51,17 @@ class GridField:
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
         self.kind = kind
-        udf = np.asarray(udf, dtype=np.float64)
+        udf = np.asarray(udf, dtype=np.float32)
         self.device = device
         self.origin = torch.as_tensor(np.asarray(origin, dtype=np.float32), device=device)
         padded = np.pad(udf, _PAD, mode="edge")
         self.shape = padded.shape
         # linear: |d| itself; cubic: B-spline coefficients of d^2 (interpolating)
-        self._lin = torch.as_tensor(padded.astype(np.float32).ravel(), device=device)
+        self._lin = torch.as_tensor(padded.ravel(), device=device)
+        sq = padded * padded
         if kind == "bspline":
-            coef = ndimage.spline_filter(padded * padded, order=3, mode="mirror", output=np.float64)
-        else:
-            coef = padded * padded
-        self._cub = torch.as_tensor(coef.astype(np.float32).ravel(), device=device)
+            sq = ndimage.spline_filter(sq.astype(np.float64), order=3, mode="mirror")
+        self._cub = torch.as_tensor(sq.astype(np.float32, copy=False).ravel(), device=device)
         a, b, c = self.shape
         self._strides = torch.tensor([b * c, c, 1], dtype=torch.int64, device=device)
         o = torch.arange(4, device=device)
@@ -117,18 +116,18 @@ class GridField:
         t = p - f
         base = (f.long() * self._strides).sum(1)
         v = self._gather(self._lin, self._off8, base, slot).view(-1, 2, 2, 2)
-        tx, ty, tz = t[:, 0, None], t[:, 1, None], t[:, 2, None]
-        wz = torch.cat([1 - tz, tz], 1)
-        vz = (v * wz[:, None, None, :]).sum(-1)  # (m, 2, 2)
+        tx, ty, tz = t[:, 0, None], t[:, 1, None, None], t[:, 2, None, None]
+        # value and z-derivative at the four (x, y) edges, then y, then x: lerps
+        vz = torch.lerp(v[..., 0], v[..., 1], tz)  # (m, 2, 2)
         dz = v[..., 1] - v[..., 0]
-        wy = torch.cat([1 - ty, ty], 1)
-        vyz = (vz * wy[:, None, :]).sum(-1)  # (m, 2)
-        dy = vz[:, :, 1] - vz[:, :, 0]
-        dzy = (dz * wy[:, None, :]).sum(-1)
-        wx = torch.cat([1 - tx, tx], 1)
-        u = (vyz * wx).sum(-1)
-        g = torch.stack([vyz[:, 1] - vyz[:, 0], (dy * wx).sum(-1), (dzy * wx).sum(-1)], 1)
-        return u, g
+        both = torch.stack([vz, dz], 1)  # (m, 2, 2, 2): [value | d/dz], x, y
+        yl = torch.lerp(both[..., 0], both[..., 1], ty)  # (m, 2, 2): [value | d/dz], x
+        dy = vz[..., 1] - vz[..., 0]  # (m, 2)
+        u = torch.lerp(yl[:, 0, 0], yl[:, 0, 1], tx[:, 0])
+        gx = yl[:, 0, 1] - yl[:, 0, 0]
+        gy = torch.lerp(dy[:, 0], dy[:, 1], tx[:, 0])
+        gz = torch.lerp(yl[:, 1, 0], yl[:, 1, 1], tx[:, 0])
+        return u, torch.stack([gx, gy, gz], 1)
 
     def cubic(
         self, x: torch.Tensor, *, slot: str | None = None

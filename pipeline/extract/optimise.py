@@ -132,13 +132,13 @@ def shrink_cover(
     step = 0
 
     def adam(g: torch.Tensor, lr: float) -> None:
+        # VectorAdam with the bias corrections folded into the step size
         nonlocal step
         step += 1
-        m1.mul_(s.beta1).add_(g, alpha=1 - s.beta1)
-        m2.mul_(s.beta2).add_((g * g).sum(1, keepdim=True), alpha=1 - s.beta2)
-        mh = m1 / (1 - s.beta1**step)
-        vh = m2 / (1 - s.beta2**step)
-        x.sub_(lr * mh / (vh.sqrt() + 1e-12))
+        m1.lerp_(g, 1 - s.beta1)
+        m2.lerp_((g * g).sum(1, keepdim=True), 1 - s.beta2)
+        scale = lr * math.sqrt(1 - s.beta2**step) / (1 - s.beta1**step)
+        x.addcdiv_(m1, m2.sqrt().add_(1e-12), value=-scale)
 
     for it in range(s.iterations):
         fine = s.cubic_from is not None and it >= s.cubic_from

@@ -23,13 +23,22 @@ def face_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     counts : (e,) int64
         Number of faces on each edge (2 for a manifold interior edge).
     """
-    half = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=-1), axis=-1).reshape(-1, 2)
-    edges, inverse, counts = np.unique(half, axis=0, return_inverse=True, return_counts=True)
+    faces = np.asarray(faces, dtype=np.int64)
+    a = np.minimum(faces, np.roll(faces, -1, axis=1)).ravel()
+    b = np.maximum(faces, np.roll(faces, -1, axis=1)).ravel()
+    # one int64 key per edge: a 1-D unique is many times faster than unique(axis=0)
+    base = int(faces.max()) + 1 if faces.size else 1
+    keys, inverse, counts = np.unique(a * base + b, return_inverse=True, return_counts=True)
+    edges = np.stack([keys // base, keys % base], axis=1)
     return edges, inverse.reshape(-1, 3).astype(np.int64), counts.astype(np.int64)
 
 
-def face_adjacency(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def face_adjacency(
+    faces: np.ndarray, edge_of_corner: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Pairs of faces sharing an edge, with that edge.
+
+    ``edge_of_corner`` (from ``face_edges``) saves recomputing the edges.
 
     Returns
     -------
@@ -38,7 +47,7 @@ def face_adjacency(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     edge_ids : (p,) int64
         The shared edge of each pair (index into ``face_edges(faces)[0]``).
     """
-    _, eoc, _ = face_edges(faces)
+    eoc = face_edges(faces)[1] if edge_of_corner is None else edge_of_corner
     e = eoc.ravel()
     f = np.repeat(np.arange(len(faces), dtype=np.int64), 3)
     order = np.argsort(e, kind="stable")
@@ -47,12 +56,16 @@ def face_adjacency(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([f[:-1][same], f[1:][same]], axis=1), e[1:][same]
 
 
-def face_components(faces: np.ndarray, n_faces: int | None = None) -> np.ndarray:
-    """Label of the edge-connected component of each face, (f,) int64."""
-    n = len(faces) if n_faces is None else n_faces
+def face_components(faces: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+    """Label of the edge-connected component of each face, (f,) int64.
+
+    ``pairs`` (from ``face_adjacency``) saves recomputing the adjacency.
+    """
+    n = len(faces)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    pairs, _ = face_adjacency(faces)
+    if pairs is None:
+        pairs, _ = face_adjacency(faces)
     graph = sparse.coo_matrix(
         (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)
     )
@@ -130,8 +143,8 @@ def split_non_manifold_vertices(
     f = len(faces)
     if f == 0:
         return vertices, faces
-    pairs, edge_ids = face_adjacency(faces)
-    edges, _, _ = face_edges(faces)
+    edges, eoc, _ = face_edges(faces)
+    pairs, edge_ids = face_adjacency(faces, eoc)
     # corner id = face * 3 + position of the vertex in that face
     rows, cols = [], []
     for end in (0, 1):
