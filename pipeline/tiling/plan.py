@@ -7,14 +7,18 @@ sites per axis, i.e. R - 2 voxels, over the unit cube plus a margin of
 ``origin``, step ``voxel``), so two tiles sample the same sites where they
 overlap and their meshes agree there; the merge then only has to weld.
 
-Layout along each axis (``c`` core voxels, ``o`` overlap voxels)::
+Layout along each axis (``c`` core, ``o`` overlap, ``m`` margin, in voxels h)::
 
-    grid of tile i:   [origin + (i c - o) h,  origin + ((i + 1) c + o) h]
-    core of tile i:   [origin + i c h,        origin + (i + 1) c h)
-    resolution - 2 = c + 2 o
+    grid of tile i:    [origin + (i c - o - m) h, origin + ((i + 1) c + o + m) h]
+    points of tile i:  [origin + (i c - o) h,     origin + ((i + 1) c + o) h)
+    core of tile i:    [origin + i c h,           origin + (i + 1) c h)
+    resolution - 2 = c + 2 (o + m)
 
-A point belongs to every tile whose grid box holds it (half-open, like the
-cores), so each site near a core face sees all of its patch neighbours.
+A point belongs to every tile whose points box holds it (half-open, like the
+cores), so each site near a core face sees all of its patch neighbours. The
+margin keeps the tile's surface off the grid's faces, as the pipeline's own
+margin around the unit cube does: the extractor's double cover must close
+inside the grid (a surface running out through a grid face breaks the cut).
 """
 
 from __future__ import annotations
@@ -32,12 +36,13 @@ DEFAULT_R0 = 0.018
 
 @dataclass(frozen=True)
 class Tile:
-    """One tile: integer index, its core box and its grid box (input coordinates
-    relative to the plan's ``offset``)."""
+    """One tile: integer index, its core, points and grid boxes (input
+    coordinates relative to the plan's ``offset``)."""
 
     index: tuple[int, int, int]
     core: np.ndarray = field(repr=False)  # (2, 3) float64
-    grid: np.ndarray = field(repr=False)  # (2, 3) float64
+    points: np.ndarray = field(repr=False)  # (2, 3) float64, core + overlap
+    grid: np.ndarray = field(repr=False)  # (2, 3) float64, points + margin
 
     @property
     def name(self) -> str:
@@ -60,7 +65,9 @@ class TilingPlan:
     resolution : int
         The pipeline's ``resolution`` (R - 1 sites, R - 2 voxels per axis).
     overlap_voxels : int
-        Overlap on each side of a core, in voxels.
+        Points overlap on each side of a core, in voxels.
+    margin_voxels : int
+        Empty grid margin beyond the points box, in voxels.
     offset : (3,) float64
         Origin of the global lattice in input coordinates.
     shape : (3,) int
@@ -72,11 +79,12 @@ class TilingPlan:
     overlap_voxels: int
     offset: np.ndarray
     shape: tuple[int, int, int]
+    margin_voxels: int = 5
 
     @property
     def core_voxels(self) -> int:
-        """Core edge length in voxels (``resolution - 2 - 2 overlap``)."""
-        return self.resolution - 2 - 2 * self.overlap_voxels
+        """Core edge length in voxels (``resolution - 2 - 2 (overlap + margin)``)."""
+        return self.resolution - 2 - 2 * (self.overlap_voxels + self.margin_voxels)
 
     @property
     def core_size(self) -> float:
@@ -98,10 +106,12 @@ class TilingPlan:
         if idx.shape != (3,) or np.any(idx < 0) or np.any(idx >= np.asarray(self.shape)):
             raise ValueError(f"tile index {index} outside the plan's shape {self.shape}")
         c = self.core_size
-        lo = idx * c
-        core = np.stack([lo, lo + c]).astype(np.float64)
-        grid = core + np.array([[-1.0], [1.0]]) * self.overlap
-        return Tile(index=tuple(int(v) for v in idx), core=core, grid=grid)
+        # (i + 1) c, not i c + c: the neighbour's lower face is the same float
+        core = np.stack([idx * c, (idx + 1) * c]).astype(np.float64)
+        sign = np.array([[-1.0], [1.0]])
+        points = core + sign * self.overlap
+        grid = core + sign * (self.overlap_voxels + self.margin_voxels) * self.voxel
+        return Tile(index=tuple(int(v) for v in idx), core=core, points=points, grid=grid)
 
     def tiles(self) -> Iterator[Tile]:
         """All tiles in C order (x slowest)."""
@@ -116,7 +126,7 @@ class TilingPlan:
         return int(np.ravel_multi_index(index, self.shape))
 
     def assign(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every (point, tile) membership: a point goes to each tile whose grid
+        """Every (point, tile) membership: a point goes to each tile whose points
         box holds it (half-open ``[lo, hi)``).
 
         Parameters
@@ -150,6 +160,7 @@ class TilingPlan:
             voxel=float(d["voxel"]),
             resolution=int(d["resolution"]),
             overlap_voxels=int(d["overlap_voxels"]),
+            margin_voxels=int(d.get("margin_voxels", 5)),
             offset=np.asarray(d["offset"], dtype=np.float64),
             shape=tuple(int(v) for v in d["shape"]),
         )
@@ -188,18 +199,18 @@ def overlap_voxels_for(
     *,
     r0: float = DEFAULT_R0,
     radius_factor: float = MAX_RADIUS_FACTOR,
-    margin_voxels: int = 4,
+    extra_voxels: int = 2,
 ) -> int:
-    """Overlap (voxels per side) so that every site of a core sees all of its
-    patch neighbours: twice the largest patch radius, converted from the
-    pipeline's unit-cube units to voxels, plus a margin for the
-    extraction's own boundary effects (the cover and cut near the grid edge).
+    """Points overlap (voxels per side) so that every site of a core sees all
+    of its patch neighbours: twice the largest patch radius, converted from
+    the pipeline's unit-cube units to voxels, plus ``extra_voxels`` for the
+    extractor's smoothing near the seam.
     """
     if resolution < 8 or resolution % 2:
         raise ValueError(f"resolution must be an even integer >= 8, got {resolution}")
     # r0 is stated at resolution 256 and scaled by 256 / R (pipeline.reconstruct)
     radius = radius_factor * r0 * 256.0 / resolution
-    return int(math.ceil(2.0 * radius / grid_voxel_normalised(resolution))) + int(margin_voxels)
+    return int(math.ceil(2.0 * radius / grid_voxel_normalised(resolution))) + int(extra_voxels)
 
 
 def grid_margin_normalised(resolution: int) -> float:
@@ -218,6 +229,7 @@ def plan_tiles(
     voxel: float,
     resolution: int = 256,
     overlap_voxels: int | None = None,
+    margin_voxels: int = 5,
     r0: float = DEFAULT_R0,
 ) -> TilingPlan:
     """Lay tiles over a scan's bounding box.
@@ -231,7 +243,10 @@ def plan_tiles(
     resolution : int
         The pipeline's ``resolution`` (even; R - 1 sites per axis per tile).
     overlap_voxels : int, optional
-        Overlap per side; default from :func:`overlap_voxels_for`.
+        Points overlap per side; default from :func:`overlap_voxels_for`.
+    margin_voxels : int
+        Empty grid margin beyond the points box (the pipeline's own margin
+        around the unit cube is about 5 voxels at every resolution).
     r0 : float
         The pipeline's base patch radius in its normalised units.
 
@@ -249,10 +264,11 @@ def plan_tiles(
     ov = overlap_voxels_for(resolution, r0=r0) if overlap_voxels is None else int(overlap_voxels)
     if resolution < 8 or resolution % 2:
         raise ValueError(f"resolution must be an even integer >= 8, got {resolution}")
-    core_vox = resolution - 2 - 2 * ov
-    if ov < 0 or core_vox <= 2 * ov:
+    core_vox = resolution - 2 - 2 * (ov + int(margin_voxels))
+    if ov < 0 or margin_voxels < 0 or core_vox <= 2 * ov:
         raise ValueError(
-            f"overlap of {ov} voxels leaves a core of {core_vox} voxels at resolution "
+            f"overlap of {ov} + margin of {margin_voxels} voxels leaves a core of "
+            f"{core_vox} voxels at resolution "
             f"{resolution}; the core must exceed twice the overlap (raise resolution)"
         )
     offset = np.floor(b[0] / voxel) * voxel
@@ -266,4 +282,5 @@ def plan_tiles(
         overlap_voxels=ov,
         offset=offset,
         shape=shape,
+        margin_voxels=int(margin_voxels),
     )

@@ -83,8 +83,9 @@ def lattice_mc(
 
 def reconstruct_whole(points, normals, plan: TilingPlan):
     """Untiled reference: one grid over all tiles' grids, same lattice."""
-    lo = -plan.overlap * np.ones(3)
-    hi = np.asarray(plan.shape) * plan.core_size + plan.overlap
+    m = (plan.overlap_voxels + plan.margin_voxels) * plan.voxel
+    lo = -m * np.ones(3)
+    hi = np.asarray(plan.shape) * plan.core_size + m
     return lattice_mc(points - plan.offset, normals, np.stack([lo, hi]), plan.voxel)
 
 

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.tiling import plan_tiles
-from pipeline.tiling.merge import TileMesh, boundary_edges, crop_to_core, merge_tiles
+from pipeline.tiling.merge import TileMesh, boundary_edges, clip_to_box, core_box, merge_tiles
 from tests.pipeline.tiling.surfaces import (
     cylinder,
     lattice_mc,
@@ -59,15 +59,13 @@ def test_tiled_equals_untiled_on_the_same_lattice(shape):
     vw, fw = reconstruct_whole(pts, nrm, plan)
     vw = vw + plan.offset
     assert sum(len(p.faces) for p in parts) > 1.3 * len(fw)  # the overlaps were real
-    # no double walls, nothing lost: the same area (the merge also collapses
-    # the zero-area slivers marching cubes leaves, so face counts differ)
+    # no double walls, nothing lost: the same area
     assert _area(merged.vertices, merged.faces) == pytest.approx(_area(vw, fw), rel=1e-3)
-    # no cracks: every open edge of the tiled mesh is an open edge of the untiled
-    # one (where the sampled surface really ends); 0.25 voxel because the merge
-    # collapses edges shorter than 0.1 voxel, which moves a rim vertex that far
+    # no cracks: no open edge on a seam, and every open edge of the tiled mesh is
+    # an open edge of the untiled one (where the sampled surface really ends)
+    assert merged.info["seam_boundary_edges"] == 0
     d, _ = cKDTree(_edge_midpoints(vw, fw)).query(_edge_midpoints(merged.vertices, merged.faces))
-    assert d.max() < 0.25 * VOXEL
-    assert merged.info["seam_boundary_edges"] <= 0.05 * merged.info["boundary_edges"]
+    assert d.max() < 0.01 * VOXEL
     assert len(boundary_edges(merged.faces)) <= len(boundary_edges(fw))
     assert _chamfer(merged.vertices, vw) < 1e-3 * VOXEL
     # float64 input coordinates throughout
@@ -83,33 +81,30 @@ def test_weld_closes_seams_between_slightly_different_tiles(shape):
     plan = plan_tiles(np.stack([pts.min(0), pts.max(0)]), voxel=VOXEL, resolution=RES)
     exact, _ = _tiled(pts, nrm, plan)
     merged, _ = _tiled(pts, nrm, plan, jitter=0.02)
-    assert merged.info["welded_vertices"] > 100
-    # open edges on the seams: at most 1 % more than the exact merge has there
-    # (those are where the real rim crosses a seam)
-    extra = merged.info["seam_boundary_edges"] - exact.info["seam_boundary_edges"]
-    assert extra <= 0.01 * merged.info["welded_vertices"]
+    assert merged.info["snapped_vertices"] > 100 and merged.info["split_edges"] > 50
+    # open seam edges: at most 2 % of the seam's vertices (measured: plane 12 of
+    # 878, cylinder 0 of 804; the plane's are where its rim meets a tile corner)
+    assert merged.info["seam_boundary_edges"] <= 0.02 * merged.info["snapped_vertices"]
+    assert _area(merged.vertices, merged.faces) == pytest.approx(
+        _area(exact.vertices, exact.faces), rel=5e-3
+    )
     assert _chamfer(merged.vertices, exact.vertices) < 0.1 * VOXEL
 
 
-def test_crop_is_a_partition():
-    """Half-open cores: every triangle of a mesh spanning many tiles is kept by
-    exactly one tile, including triangles whose centroid is on a core face."""
+def test_clip_is_a_partition():
+    """Clipping to the half-open cores splits every triangle among the tiles:
+    the pieces' areas add up to the mesh's, and each piece is inside its core."""
     pts, nrm = tilted_plane(20_000, seed=3)
     plan = plan_tiles(np.stack([pts.min(0), pts.max(0)]), voxel=VOXEL, resolution=RES)
     v, f = reconstruct_whole(pts, nrm, plan)
-    # add triangles whose centroid lies exactly on core faces and corners
-    c = plan.core_size
-    tri = np.array([[c, 0.3, 0.4], [c, 0.31, 0.4], [c, 0.3, 0.41]])
-    tri[:, 1:] -= tri[:, 1:].mean(0) - [c, c]
-    v = np.concatenate([v, tri])
-    f = np.concatenate([f, [[len(v) - 3, len(v) - 2, len(v) - 1]]])
-    from pipeline.tiling.merge import core_box
-
-    kept = 0
+    total = 0.0
     for tile in plan.tiles():
-        _, fk = crop_to_core(v, f, core_box(plan, tile))
-        kept += len(fk)
-    assert kept == len(f)
+        box = core_box(plan, tile)
+        vk, fk = clip_to_box(v, f, box)
+        if len(fk):
+            assert np.all(vk >= box[0] - 1e-12) and np.all(vk <= box[1] + 1e-12)
+            total += _area(vk, fk)
+    assert total == pytest.approx(_area(v, f), rel=1e-9)
 
 
 def test_empty_and_invalid():
@@ -120,5 +115,5 @@ def test_empty_and_invalid():
     with pytest.raises(ValueError, match="tol"):
         merge_tiles(plan, [], tol=-1.0)
     with pytest.raises(ValueError, match="faces"):
-        crop_to_core(np.zeros((3, 3)), np.zeros((2, 2), int), t.core)
+        clip_to_box(np.zeros((3, 3)), np.zeros((2, 2), int), t.core)
     assert plane_normals(np.zeros((2, 3))).shape == (2, 3)

@@ -19,12 +19,12 @@ def _cloud(n: int = 20_000, seed: int = 0) -> np.ndarray:
 
 
 def _expected(points: np.ndarray, manifest: TileManifest) -> dict[str, np.ndarray]:
-    """Brute force: for each tile, the sorted rows of the points inside its grid box."""
+    """Brute force: for each tile, the rows of the points inside its points box."""
     plan = manifest.plan
     rel = points - plan.offset
     out = {}
     for tile in plan.tiles():
-        inside = np.all((rel >= tile.grid[0]) & (rel < tile.grid[1]), axis=1)
+        inside = np.all((rel >= tile.points[0]) & (rel < tile.points[1]), axis=1)
         if inside.any():
             out[tile.name] = rel[inside]
     return out
@@ -162,19 +162,19 @@ def test_voxel_from_spacing(tmp_path):
 
 def test_overlap_covers_twice_the_largest_patch_radius():
     # at resolution 256 the pipeline's grid spans 1.04 unit-cube units = 254 voxels
-    ov = overlap_voxels_for(256, r0=0.018, margin_voxels=0)
+    ov = overlap_voxels_for(256, r0=0.018, extra_voxels=0)
     assert ov * 1.04 / 254 >= 2 * 1.35 * 0.018
     assert (ov - 1) * 1.04 / 254 < 2 * 1.35 * 0.018
-    assert overlap_voxels_for(256) == ov + 4 == 16
+    assert overlap_voxels_for(256) == ov + 2 == 14
     # r0 scales as 256 / R: the same number of voxels at every resolution
-    assert abs(overlap_voxels_for(64, margin_voxels=0) - ov) <= 1
+    assert abs(overlap_voxels_for(64, extra_voxels=0) - ov) <= 1
 
 
 def test_invalid_input(tmp_path):
     with pytest.raises(ValueError, match="voxel"):
         plan_tiles(np.zeros((2, 3)), voxel=0.0)
     with pytest.raises(ValueError, match="core"):
-        plan_tiles(np.zeros((2, 3)), voxel=0.1, resolution=16, overlap_voxels=5)
+        plan_tiles(np.zeros((2, 3)), voxel=0.1, resolution=16, overlap_voxels=3)
     with pytest.raises(ScanSourceError, match="no such file"):
         open_scan(tmp_path / "missing.laz")
     np.save(tmp_path / "flat.npy", np.zeros(10))
