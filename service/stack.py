@@ -122,6 +122,30 @@ def start_seaweed(
     s3_port: int | None = None,
     log: Path | None = None,
     timeout: float = 60.0,
+    attempts: int = 3,
+) -> SeaweedS3:
+    """``weed mini`` on free loopback ports; retried on fresh ports if it exits at start
+    (another process may take a "free" port between our probe and its bind)."""
+    for attempt in range(attempts):
+        try:
+            return _start_seaweed_once(
+                data_dir, access_key=access_key, secret_key=secret_key, s3_port=s3_port,
+                log=log, timeout=timeout,
+            )  # fmt: skip
+        except RuntimeError:
+            if attempt == attempts - 1 or s3_port is not None:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _start_seaweed_once(
+    data_dir: Path,
+    *,
+    access_key: str,
+    secret_key: str,
+    s3_port: int | None,
+    log: Path | None,
+    timeout: float,
 ) -> SeaweedS3:
     """``weed mini`` bound to 127.0.0.1 on free ports, with one S3 identity.
 

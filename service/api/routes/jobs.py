@@ -163,8 +163,20 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
 
 
 def _save_and_enqueue(services: Services, rec: JobRecord) -> None:
+    """Record first (the truth), then queue; a broker failure fails the job visibly (503)."""
     services.store.save(rec)
-    services.enqueue(rec.tenant, rec.id)
+    try:
+        services.enqueue(rec.tenant, rec.id)
+    except Exception as exc:
+        from ...jobs import now_iso
+
+        rec.state, rec.error, rec.finished_at = (
+            "failed",
+            f"could not queue the job: {exc}",
+            now_iso(),
+        )
+        services.store.save(rec)
+        raise HTTPException(503, f"the job queue is unavailable ({exc}); retry later") from exc
 
 
 @router.get("", response_model=JobList, summary="List your jobs, newest first")

@@ -6,6 +6,7 @@ import io
 import json
 import zipfile
 
+import httpx
 import pytest
 import trimesh
 
@@ -72,3 +73,35 @@ def test_zip_errors(client, finished):
     r = client.post("/v1/downloads", json={"ids": [finished[0]["id"], queued]})
     assert r.status_code in (200, 409)  # 409 unless the job already finished
     wait_for(client, queued)
+
+
+def test_mesh_redirect_to_presigned_url(client, finished):
+    job = finished[0]
+    r = client.get(f"/v1/jobs/{job['id']}/mesh", params={"redirect": "true"})
+    assert r.status_code == 307
+    url = r.headers["location"]
+    assert url.startswith("http://127.0.0.1:") and "X-Amz-Signature" in url
+    direct = httpx.get(url)  # no API key: the signature is the authorisation
+    assert direct.status_code == 200
+    assert direct.content == client.get(f"/v1/jobs/{job['id']}/mesh").content
+
+
+def test_finished_jobs_survive_losing_redis(finished, service_env, api_keys):
+    """A second API with an empty Redis namespace (as after losing Redis) still serves them."""
+    from service.stack import free_port, start_api, stop
+
+    port = free_port()
+    env = service_env | {"GEOLA_REDIS_PREFIX": service_env["GEOLA_REDIS_PREFIX"] + "fresh:"}
+    proc = start_api(env, port=port)
+    try:
+        with httpx.Client(
+            base_url=f"http://127.0.0.1:{port}", headers={"X-API-Key": api_keys["alpha"]}
+        ) as c:
+            for j in finished:
+                again = c.get(f"/v1/jobs/{j['id']}").json()
+                assert again["state"] == "succeeded" and again["counts"] == j["counts"]
+                assert c.get(f"/v1/jobs/{j['id']}/mesh").status_code == 200
+            listed = {x["id"] for x in c.get("/v1/jobs", params={"tag": "bulk"}).json()["items"]}
+            assert {j["id"] for j in finished} <= listed
+    finally:
+        stop(proc)
