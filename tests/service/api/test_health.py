@@ -35,3 +35,33 @@ def test_openapi(api_url):
     form = spec["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["multipart/form-data"]
     assert "file" in form["schema"]["properties"]
     assert httpx.get(api_url + "/docs").status_code == 200
+
+
+def test_broker_down(tmp_path, service_env, api_keys):
+    """Redis unreachable: /readyz says so (503) and an upload fails visibly (503, record failed)."""
+    from service.stack import free_port, start_api, stop
+    from tests.paths import SCANS
+
+    env = service_env | {
+        "GEOLA_STORAGE_BACKEND": "local",
+        "GEOLA_STORAGE_DIR": str(tmp_path / "store"),
+        "GEOLA_REDIS_URL": f"redis://127.0.0.1:{free_port()}/0",
+    }
+    port = free_port()
+    proc = start_api(env, port=port)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        r = httpx.get(url + "/readyz", timeout=30)
+        assert r.status_code == 503 and not r.json()["broker"]["ok"] and r.json()["storage"]["ok"]
+        scan = SCANS / "laspy_simple.las"
+        r = httpx.post(
+            url + "/v1/jobs",
+            headers={"X-API-Key": api_keys["alpha"]},
+            files={"file": (scan.name, scan.read_bytes())},
+            timeout=60,
+        )
+        assert r.status_code == 503 and "queue" in r.json()["detail"]
+        records = list((tmp_path / "store" / "jobs" / "alpha").glob("*/job.json"))
+        assert len(records) == 1 and '"state": "failed"' in records[0].read_text()
+    finally:
+        stop(proc)
