@@ -7,15 +7,16 @@ import torch
 from pipeline.cli import main
 from pipeline.udf import load_predictor
 from pipeline.udf.config import ModelConfig, TrainConfig
-from pipeline.udf.synthetic import SyntheticConfig
-from pipeline.udf.train import _lr, random_rotations, train
+from pipeline.udf.model import LocalUDFNet
+from pipeline.udf.synthetic import SyntheticConfig, generate
+from pipeline.udf.train import _lr, evaluate_mae, random_rotations, train
 
 TINY = SyntheticConfig(families={"smooth": 1.0}, queries_per_surface=8, n_in=(12.0, 200.0))
 
 
 def _cfg(**kw):
     base = dict(
-        model=ModelConfig(width=16, n_sorted=8, head=32),
+        model=ModelConfig(width=16, n_sorted=8, head=32, geo_features=False, geo_skip=False),
         steps=60,
         batch=32,
         lr=3e-3,
@@ -31,16 +32,23 @@ def _cfg(**kw):
 
 
 def test_tiny_run_lowers_the_loss(tmp_path):
+    """From scratch (no geometric skip, which would start near the answer)."""
+    cfg = _cfg()
+    val = generate(128, seed=77, config=TINY)
+    torch.manual_seed(cfg.seed)  # train() initialises the same way
+    before = evaluate_mae(LocalUDFNet(cfg.model), val, r=TINY.r)
     losses = []
     res = train(
-        _cfg(),
+        cfg,
         tmp_path,
         synthetic=TINY,
         progress=lambda s, st: losses.append(st["loss"]),
         log=lambda s: None,
     )
     assert res["step"] == 60
-    assert losses[-1] < 0.7 * losses[0]
+    after = evaluate_mae(load_predictor(tmp_path / "last.ckpt", device="cpu").model, val, r=TINY.r)
+    assert after < 0.8 * before  # measured 0.235 r -> 0.154 r
+    assert losses[-1] < losses[0]
     for name in ("config.json", "last.ckpt", "best.pt", "best.json"):
         assert (tmp_path / name).is_file()
     cfg = json.loads((tmp_path / "config.json").read_text())
