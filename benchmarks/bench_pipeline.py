@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--thresholds",
         nargs="+",
-        default=["0.08"],
+        default=["0.05"],
         help="adaptive refine thresholds to compare ('none' = no refinement)",
     )
     ap.add_argument("--no-baseline", action="store_true")

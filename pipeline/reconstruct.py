@@ -119,7 +119,7 @@ class ReconstructOptions:
     device: str = "auto"
     weights: str | None = None
     r0: float = 0.018
-    refine_threshold: float | None = 0.08
+    refine_threshold: float | None = 0.05
     min_neighbours: int = 5
     gather_k: int = 256
     s_max: float = 1.35
