@@ -181,7 +181,7 @@ def tile_scan(
     overlap_voxels: int | None = None,
     r0: float = DEFAULT_R0,
     chunk_size: int = DEFAULT_CHUNK,
-    buffer_bytes: int = 256 * 2**20,
+    buffer_bytes: int = 128 * 2**20,
     min_points: int = 1,
     progress: Callable[[float], None] | None = None,
 ) -> TileManifest:
