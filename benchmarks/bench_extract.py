@@ -121,6 +121,16 @@ def main() -> None:
             o3d.core.Tensor(mesh.faces.astype(np.uint32)),
         )
         d = scene.compute_distance(o3d.core.Tensor(res.vertices.astype(np.float32))).numpy() / h
+        # coverage: GT samples -> output mesh (lost surface shows here)
+        import trimesh
+
+        gt_pts, _ = trimesh.sample.sample_surface(mesh, 100_000, seed=1)
+        out_scene = o3d.t.geometry.RaycastingScene()
+        out_scene.add_triangles(
+            o3d.core.Tensor(res.vertices.astype(np.float32)),
+            o3d.core.Tensor(res.faces.astype(np.uint32)),
+        )
+        dg = out_scene.compute_distance(o3d.core.Tensor(gt_pts.astype(np.float32))).numpy() / h
         comps = int(face_components(res.faces).max() + 1) if len(res.faces) else 0
         rows.append(
             (
@@ -133,13 +143,15 @@ def main() -> None:
                 cpu,
                 float(d.mean()),
                 float(np.percentile(d, 95)),
+                float(dg.mean()),
+                float((dg > 1.0).mean()),
                 comps,
                 non_manifold_edge_count(res.faces),
                 boundary_edge_count(res.faces),
             )
         )
     print(f"# mesh {args.mesh}, torch threads {args.threads}, distances in grid spacings h")
-    head = "| n | device | cover V | out F | cover s | optimise s | cut s | cleanup s | total s | total CPU s | mean d/h | p95 d/h | comps | non-manifold e | boundary e |"
+    head = "| n | device | cover V | out F | cover s | optimise s | cut s | cleanup s | total s | total CPU s | out->GT mean d/h | out->GT p95 d/h | GT->out mean d/h | GT >1h from out | comps | non-manifold e | boundary e |"
     print(head)
     print(
         "|" + "---|" * head.count("|")[:-1]
@@ -149,7 +161,8 @@ def main() -> None:
     for r in rows:
         print(
             f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.2f} | {r[7]:.2f} | "
-            f"{r[8]:.2f} | {r[9]:.2f} | {r[10]:.4f} | {r[11]:.3f} | {r[12]} | {r[13]} | {r[14]} |"
+            f"{r[8]:.2f} | {r[9]:.2f} | {r[10]:.4f} | {r[11]:.3f} | {r[12]:.3f} | {r[13]:.2%} | "
+            f"{r[14]} | {r[15]} | {r[16]} |"
         )
 
 

@@ -103,6 +103,10 @@ def one_layer(
     pair_comp = comp[pairs_all[:, 0]]
     pair_order = np.argsort(pair_comp, kind="stable")
     pair_start = np.r_[0, np.cumsum(np.bincount(pair_comp, minlength=n_comp))]
+    # each component's majority twin component (-1: no twins)
+    major_of = np.full(n_comp, -1, dtype=np.int64)
+    has = np.diff(counts.indptr) > 0
+    major_of[has] = np.asarray(counts[has].argmax(axis=1)).ravel()
     for c in np.argsort(-size, kind="stable"):
         fidx = face_order[face_start[c] : face_start[c + 1]]
         row = counts.getrow(c)
@@ -122,8 +126,14 @@ def one_layer(
         rep.sausages += 1
         kept_comp[c] = True
         sel = pair_order[pair_start[c] : pair_start[c + 1]]
+        # a sausage may also carry one shell of a closed part (a body with thin open
+        # parts): faces whose twin lies in a shell that will be dropped as this
+        # component's twin are pinned to the kept side
+        pf = partner[fidx]
+        pc = np.where(pf >= 0, comp[np.maximum(pf, 0)], c)
+        pin = (pc != c) & (major_of[pc] == c)
         side, imb, tries = _cut_component(
-            fidx, pairs_all[sel], edge_ids[sel], vertices, faces, nrm, partner, s, rng, local
+            fidx, pairs_all[sel], edge_ids[sel], vertices, faces, nrm, partner, s, rng, local, pin
         )
         rep.imbalance.append(imb)
         rep.retries += tries
@@ -156,13 +166,16 @@ def _cut_component(
     s: CutSettings,
     rng: np.random.Generator,
     local: np.ndarray | None = None,
+    pin: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, int]:
     """Min-cut one sausage into its two layers; returns the source side (local mask)."""
     n = len(fidx)
     local = np.full(len(faces), -1, dtype=np.int64) if local is None else local
     local[fidx] = np.arange(n)
     try:
-        return _cut_layers(fidx, pairs, local, vertices, faces, nrm, partner, s, rng)
+        if pin is None:
+            pin = np.zeros(n, dtype=bool)
+        return _cut_layers(fidx, pairs, local, vertices, faces, nrm, partner, s, rng, pin)
     finally:
         local[fidx] = -1
 
@@ -177,6 +190,7 @@ def _cut_layers(
     partner: np.ndarray,
     s: CutSettings,
     rng: np.random.Generator,
+    pin: np.ndarray,
 ) -> tuple[np.ndarray, float, int]:
     n = len(fidx)
     a, b = local[pairs[:, 0]], local[pairs[:, 1]]
@@ -208,6 +222,8 @@ def _cut_layers(
             fraction *= 1.5
             continue
         in_region[lp[in_region & (lp >= 0)]] = False  # never pin both twins to one side
+        sink = sink[~pin[sink]]
+        in_region |= pin
         in_region[sink] = False
         g = maxflow.Graph[float](n, len(a))
         nodes = g.add_nodes(n)
@@ -217,7 +233,10 @@ def _cut_layers(
         g.add_grid_tedges(nodes[sink], np.zeros(len(sink)), np.full(len(sink), inf))
         g.maxflow()
         side = ~g.get_grid_segments(nodes)
-        imb = abs(2 * int(side.sum()) - n) / n
+        # balance over the faces with a twin here (pinned shell faces all go one way)
+        paired = lp >= 0
+        m = max(int(paired.sum()), 1)
+        imb = abs(2 * int(side[paired].sum()) - m) / m
         if best is None or imb < best[0]:
             best = (imb, side)
         if imb <= s.max_imbalance:
