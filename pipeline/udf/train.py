@@ -101,6 +101,14 @@ class _Pool:
         self.size, self.chunks = e, self.chunks + 1
         return True
 
+    def cached_next(self) -> bool:
+        """Whether the next chunk is already on disk (and fits)."""
+        return (
+            self.cache is not None
+            and self.size < self.cfg.dataset_size
+            and (self.cache / f"chunk-{self.chunks:05d}.npz").is_file()
+        )
+
     def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.q[: self.size], self.p[: self.size], self.u[: self.size]
 
@@ -158,7 +166,10 @@ def train(
     val = generate(config.val_size, seed=config.seed + 999_331, config=synth)
     pool = _Pool(config, synth, out / "pool")
     pool.grow()
-    # rebuild the pool to where a resumed run was (same seeds)
+    # reload every cached chunk (a resumed run keeps all the data it had), then
+    # rebuild the pool to where a resumed run should be (same seeds)
+    while pool.cached_next():
+        pool.grow()
     while resume and step and pool.size < min(config.dataset_size, _pool_target(config, step)):
         pool.grow()
     log(
