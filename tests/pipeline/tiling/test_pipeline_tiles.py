@@ -1,0 +1,77 @@
+"""The tiled mode on the real pipeline (network + DCUDF): a tilted plane
+crossing a tile border, reconstructed tiled (through the CLI helper) and
+untiled at the same voxel size."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from pipeline.io import PointCloud
+from pipeline.reconstruct import ReconstructOptions, reconstruct
+from pipeline.tiling.cli import add_tiling_arguments, run_tiled
+from tests.pipeline.tiling.surfaces import tilted_plane
+
+VOXEL = 0.02
+RES = 96
+
+
+def _plane_residual(v: np.ndarray) -> float:
+    """Mean distance (voxels) of vertices to the sampled plane."""
+    x, y, z = v.T
+    n = np.linalg.norm([0.3, 0.2, 1.0])
+    return float(np.abs(z - (0.3 * (x - 100) + 0.2 * (y - 200) + 10.5)).mean() / n / VOXEL)
+
+
+@pytest.mark.slow
+def test_tiled_pipeline_matches_untiled(tmp_path):
+    pts, _ = tilted_plane(60_000, seed=0)
+    pts = pts[(pts[:, 0] < 101.8) & (pts[:, 1] < 200.8)]  # 1.8 x 0.8 m: two tiles along x
+    np.save(tmp_path / "plane.npy", pts)
+    p = argparse.ArgumentParser()
+    p.add_argument("input")
+    p.add_argument("-o", "--output")
+    add_tiling_arguments(p)
+    args = p.parse_args(
+        [str(tmp_path / "plane.npy"), "-o", str(tmp_path / "tiled.ply"), "--voxel", str(VOXEL)]
+    )
+    options = ReconstructOptions(resolution=RES, device="cpu")
+    assert run_tiled(args, options) == 0
+    report = json.loads((tmp_path / "tiled.json").read_text())
+    assert report["counts"]["tiles"] == 2 and report["plan"]["shape"] == [2, 1, 1]
+    tiled = trimesh.load(tmp_path / "tiled.ply", process=False)
+
+    # untiled: one grid over the whole plane with about the same voxel
+    off = pts.min(axis=0)
+    res = 2 * int(np.ceil((1.8 * 1.04 / VOXEL + 2) / 2))
+    cloud = PointCloud(
+        points=pts - off,
+        offset=off,
+        source="plane",
+        format="npy",
+        n_read=len(pts),
+        n_nonfinite=0,
+        n_duplicates=0,
+    )
+    whole = reconstruct(cloud, ReconstructOptions(resolution=res, device="cpu"))
+
+    # as accurate as the untiled run (measured 0.43 vs 0.45 voxel)
+    assert _plane_residual(tiled.vertices) < 1.25 * _plane_residual(whole.vertices) + 0.05
+    # the same surface: symmetric mean distance under one voxel (measured 0.56)
+    a = trimesh.Trimesh(tiled.vertices - off, tiled.faces)
+    b = trimesh.Trimesh(whole.vertices - off, whole.faces)
+    sa = trimesh.sample.sample_surface(a, 30_000, seed=1)[0]
+    sb = trimesh.sample.sample_surface(b, 30_000, seed=1)[0]
+    cd = 0.5 * (cKDTree(sb).query(sa)[0].mean() + cKDTree(sa).query(sb)[0].mean())
+    assert cd < 1.0 * VOXEL
+    # the seam is stitched: most of it closed (measured 14 open edges of ~110
+    # seam vertices on this network; see docs/tiling.md), no double wall
+    m = report["merge"]
+    assert m["snapped_vertices"] > 50
+    assert m["seam_boundary_edges"] <= 0.25 * m["snapped_vertices"]
+    assert a.area == pytest.approx(b.area, rel=0.08)
