@@ -47,6 +47,7 @@ class CutReport:
     unpaired: int = 0
     imbalance: list[float] = field(default_factory=list)
     retries: int = 0
+    restored: int = 0
 
 
 def one_layer(
@@ -107,6 +108,7 @@ def one_layer(
     major_of = np.full(n_comp, -1, dtype=np.int64)
     has = np.diff(counts.indptr) > 0
     major_of[has] = np.asarray(counts[has].argmax(axis=1)).ravel()
+    dropped: list[np.ndarray] = []
     for c in np.argsort(-size, kind="stable"):
         fidx = face_order[face_start[c] : face_start[c + 1]]
         row = counts.getrow(c)
@@ -119,6 +121,7 @@ def one_layer(
         if major != c:
             if kept_comp[major]:
                 rep.shell_pairs += 1
+                dropped.append(fidx)
                 continue  # the twin shell is kept
             kept_comp[c] = True
             keep[fidx] = True
@@ -138,6 +141,13 @@ def one_layer(
         rep.imbalance.append(imb)
         rep.retries += tries
         keep[fidx[side]] = True
+    # a dropped shell's faces whose twin did not survive (its twin component was
+    # cut there, or it has none) are the only cover of that part: restore them
+    for fidx in dropped:
+        pf = partner[fidx]
+        lost = (pf < 0) | ~keep[np.maximum(pf, 0)]
+        keep[fidx[lost]] = True
+        rep.restored += int(lost.sum())
     return keep, rep
 
 

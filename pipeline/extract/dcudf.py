@@ -165,6 +165,7 @@ def extract_mesh(
             unpaired=rep.unpaired,
             cut_imbalance=[round(v, 4) for v in rep.imbalance],
             cut_retries=rep.retries,
+            restored_faces=rep.restored,
         )
     timings["cut"] = time.perf_counter() - t0
     cpu["cut"], c0 = time.process_time() - c0, time.process_time()
