@@ -392,9 +392,9 @@ def reconstruct(
             pts, nb, radius, k=k, duplicate=duplicate, rng=rng, min_points=o.min_neighbours + 1
         )
         ok = counts > 0
-        sites = sites[ok]
+        if not ok.all():  # sites with no point in reach are left to the fill
+            sites, patches = sites[ok], patches[ok]
         queries = grid.xyz(sites).astype(np.float32)
-        patches = patches[ok]
         patch_time += time.perf_counter() - t
         t = time.perf_counter()
         pred = predictor.predict(
