@@ -342,6 +342,7 @@ def reconstruct(
     """
     o = options or ReconstructOptions()
     o.validate()
+    gt_frame = _load_gt(gt) if gt is not None else None  # fail before the work, not after
     prog = _Progress(progress)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -460,21 +461,43 @@ def reconstruct(
             }
         ),
     }
-    if gt is not None:
-        report["metrics"] = gt_metrics(vertices, faces, gt)
+    if gt_frame is not None:
+        report["metrics"] = gt_metrics(vertices, faces, *gt_frame)
     prog("extract", 1.0)
     if progress is not None:
         progress("done", 1.0)
     return ReconstructionResult(vertices=vertices, faces=faces, report=report)
 
 
-def gt_metrics(vertices: np.ndarray, faces: np.ndarray, gt: str | Path) -> dict[str, Any]:
-    """CD/F1/NC (EVAL.md) of a mesh in the GT's frame, both normalised by the GT."""
+def _load_gt(gt: str | Path) -> tuple[Any, np.ndarray]:
+    """The GT normalised as EVAL.md says, with the input-frame -> GT-frame transform."""
+    from .metrics import load_gt, normalise_gt
+
+    try:
+        return normalise_gt(load_gt(gt))
+    except Exception as exc:  # any loader failure: a bad GT file, reported as an option error
+        raise ValueError(f"{Path(gt).name}: cannot read the GT mesh ({exc})") from exc
+
+
+def gt_metrics(
+    vertices: np.ndarray, faces: np.ndarray, gt_mesh: Any, transform: np.ndarray
+) -> dict[str, Any]:
+    """CD/F1/NC (EVAL.md) of a mesh in the GT's input frame.
+
+    Parameters
+    ----------
+    vertices : (v, 3) float
+        The reconstruction, in the input (= GT file) frame.
+    faces : (f, 3) int
+    gt_mesh : trimesh.Trimesh
+        The normalised GT (:func:`pipeline.metrics.normalise_gt`).
+    transform : (4, 4) float
+        Its input-frame -> normalised-frame transform, applied to ``vertices``.
+    """
     import trimesh
 
-    from .metrics import load_gt, mesh_metrics, normalise_gt
+    from .metrics import mesh_metrics
 
-    gt_mesh, transform = normalise_gt(load_gt(gt))
     v = np.asarray(vertices, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
     recon = trimesh.Trimesh(v, faces, process=False)
     return _jsonable(mesh_metrics(recon, gt_mesh))

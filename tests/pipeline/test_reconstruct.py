@@ -162,7 +162,7 @@ def test_bad_inputs(standins, tmp_path):
 
 #: CD x100 (EVAL.md, L1, both directions) bound at resolution 64: the fine spacing is
 #: h = 0.019, so 2.0 means a mean two-way error under ~1.1 h. Measured with the first
-#: shipped checkpoint: sphere ~1.1, sheet ~1.2 (docs/pipeline.md).
+#: shipped checkpoints: sphere 1.0-1.1, sheet 0.9 (docs/pipeline.md).
 CD_BOUND = 2.0
 
 

@@ -72,6 +72,13 @@ def test_bad_files_give_one_line_and_exit_2(tmp_path):
     assert not (tmp_path / "o.ply").exists() and not (tmp_path / "o.json").exists()
 
 
+def test_unreadable_gt_fails_before_the_work(tmp_path):
+    (tmp_path / "gt.obj").write_text("not a mesh\n")
+    sub = _cli(str(EXAMPLE), "-o", str(tmp_path / "o.ply"), "--gt", str(tmp_path / "gt.obj"))
+    assert sub.returncode == 2 and "gt.obj" in sub.stderr
+    assert not (tmp_path / "o.ply").exists()
+
+
 def test_bad_options_exit_2(tmp_path):
     sub = _cli(str(EXAMPLE), "-o", str(tmp_path / "o.stl"))
     assert sub.returncode == 2 and "o.stl" in sub.stderr
