@@ -218,14 +218,14 @@ def train(
                     meta={
                         "step": step,
                         "val_mae_r": mae,
-                        "seconds": time.time() - t0,
+                        "seconds": elapsed(),
                         "patches_seen": step * config.batch,
                         "pool": pool.size,
                     },
                 )
             log(
                 f"step {step}: loss {running:.4f} val MAE {mae:.4f} r (best {best:.4f}) pool {pool.size} "
-                f"{time.time() - t0:.0f}s"
+                f"{elapsed():.0f}s"
             )
         if step % config.ckpt_every == 0 or done:
             ck = {
