@@ -8,6 +8,7 @@ the rest set to the far value 10, and cached under .cache/extract/.
     .venv/bin/python benchmarks/bench_extract.py                # 128 and 256, truck
     .venv/bin/python benchmarks/bench_extract.py --sizes 128 --mesh fandisk.obj
     .venv/bin/python benchmarks/bench_extract.py --threads 2 --device auto
+    .venv/bin/python benchmarks/bench_extract.py --analytic     # the tests' shapes
 
 Wall times on a shared machine are noisy; "total CPU s" (process time) is the
 check: with one thread and an idle core it is the wall time to expect.
@@ -89,6 +90,39 @@ def cached_grid(mesh_name: str, n: int):
     return np.load(path), mesh
 
 
+def analytic_table() -> None:
+    """Accuracy and topology on the analytic grids of the tests (docs/extract.md table)."""
+    import trimesh
+
+    from pipeline.extract.topology import euler_characteristic
+    from tests.pipeline.extract import shapes as S
+    from tests.pipeline.extract.test_dcudf import _folds
+
+    print(
+        "| shape | n | faces | out->true mean (h) | true->out mean (h) | true->out max (h) "
+        "| comps | chi | boundary edges | folded pairs | time s |"
+    )
+    print("|" + "|".join(["---"] * 11) + "|")
+    cases = [(S.sphere(), 64), (S.hemisphere(), 64), (S.sheet(), 64)]
+    cases += [(S.two_sheets(4 / 63), 64), (S.cube(), 64), (S.cylinder(), 64), (S.sphere(0.4), 128)]
+    for sh, n in cases:
+        h = 1 / (n - 1)
+        t = time.perf_counter()
+        r = extract_mesh(S.grid(sh, n), S.BOUNDS, device="cpu")
+        dt = time.perf_counter() - t
+        m = trimesh.Trimesh(r.vertices, r.faces, process=False)
+        op, _ = trimesh.sample.sample_surface(m, 20000, seed=1)
+        do = sh.distance(op) / h
+        _, di, _ = trimesh.proximity.closest_point(m, sh.sample(2000, np.random.default_rng(0)))
+        di = di / h
+        print(
+            f"| {sh.name} | {n} | {len(r.faces)} | {do.mean():.4f} | {di.mean():.3f} | "
+            f"{di.max():.2f} | {face_components(r.faces).max() + 1} | "
+            f"{euler_characteristic(r.faces)} | {boundary_edge_count(r.faces)} | "
+            f"{len(_folds(r.vertices, r.faces))} | {dt:.2f} |"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -100,8 +134,12 @@ def main() -> None:
     ap.add_argument(
         "--iterations", type=int, default=None, help="override ShrinkSchedule.iterations"
     )
+    ap.add_argument("--analytic", action="store_true", help="the analytic-grid table instead")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.analytic:
+        analytic_table()
+        return
     bounds = np.array([[-HALF] * 3, [HALF] * 3])
     import open3d as o3d
 
@@ -148,6 +186,7 @@ def main() -> None:
                 comps,
                 non_manifold_edge_count(res.faces),
                 boundary_edge_count(res.faces),
+                res.info["cpu_seconds"],
             )
         )
     print(f"# mesh {args.mesh}, torch threads {args.threads}, distances in grid spacings h")
@@ -164,6 +203,9 @@ def main() -> None:
             f"{r[8]:.2f} | {r[9]:.2f} | {r[10]:.4f} | {r[11]:.3f} | {r[12]:.3f} | {r[13]:.2%} | "
             f"{r[14]} | {r[15]} | {r[16]} |"
         )
+    for r in rows:
+        cpu = ", ".join(f"{k} {v:.2f}" for k, v in r[17].items())
+        print(f"# n={r[0]}: process CPU seconds per step: {cpu}")
 
 
 if __name__ == "__main__":

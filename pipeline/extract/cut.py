@@ -152,17 +152,31 @@ def one_layer(
 
 
 def _partners(cen: np.ndarray, nrm: np.ndarray, radius: float) -> np.ndarray:
-    """Index of the nearest face with an opposed normal (cos < -0.5) within ``radius``, or -1."""
-    k = min(8, len(cen))
-    dist, idx = cKDTree(cen).query(cen, k=k, distance_upper_bound=radius)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    ok = np.isfinite(dist)
-    safe = np.where(ok, idx, 0)
-    opposed = ok & ((nrm[safe] * nrm[:, None, :]).sum(-1) < -0.5)
-    first = np.argmax(opposed, axis=1)
-    found = opposed[np.arange(len(cen)), first]
-    return np.where(found, safe[np.arange(len(cen)), first], -1)
+    """Index of the nearest face with an opposed normal (cos < -0.5) within ``radius``, or -1.
+
+    The shrunk layers nearly coincide, so the twin is mostly among the two
+    nearest centroids: those are asked first, the eight nearest only for the rest.
+    """
+    c32 = cen.astype(np.float32)
+    n32 = nrm.astype(np.float32)
+    tree = cKDTree(c32)
+    out = np.full(len(cen), -1, dtype=np.int64)
+    todo = np.arange(len(cen))
+    for k in (2, 8):
+        k = min(k, len(cen))
+        if len(todo) == 0:
+            break
+        _, idx = tree.query(c32[todo], k=k, distance_upper_bound=radius)
+        idx = idx.reshape(len(todo), k)
+        ok = idx < len(cen)
+        safe = np.where(ok, idx, 0)
+        opposed = ok & (np.einsum("mkc,mc->mk", n32[safe], n32[todo]) < -0.5)
+        first = np.argmax(opposed, axis=1)
+        rows = np.arange(len(todo))
+        found = opposed[rows, first]
+        out[todo[found]] = safe[rows, first][found]
+        todo = todo[~found]
+    return out
 
 
 def _cut_component(

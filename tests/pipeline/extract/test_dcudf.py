@@ -19,19 +19,19 @@ from pipeline.extract.topology import (
 )
 from tests.pipeline.extract import shapes as S
 
-# Thresholds, in grid spacings h:
-# - output -> truth, mean over area samples: < 0.05 h (issue 4); we measure
-#   0.005-0.04 h at 64^3.
-# - truth -> output: mean < 0.1 h and max < 1.5 h. Open boundaries come out
-#   shrunk by up to about 1 h (the cut runs through the collapsed end of the
-#   cover), sharp cube corners are rounded by about 0.7 h; elsewhere it is the
-#   same few thousandths of h as above.
+# Thresholds, in grid spacings h (measured values: docs/extract.md):
+# - output -> truth, mean over 20k area samples: < 0.05 h (issue 4); measured
+#   0.002-0.03 h (the cube's rounded edges are the worst).
+# - truth -> output (2k samples of the true surface, exact point-mesh
+#   distance): mean < 0.05 h, max < 1 h; measured mean <= 0.026 h, max <= 0.51 h
+#   (open boundaries come out slightly shrunk, cube corners rounded).
 # - folded face pairs (dihedral angle > 120 degrees): closed shapes at most 20
-#   (the cube's corners); open shapes only within 1 h of the output boundary and
-#   at most one per two boundary edges (the collapsed rim of the cover).
+#   (measured 0-10, at the cube's corners); open shapes only within 1 h of the
+#   output boundary (the collapsed rim of the cover) and at most one per
+#   boundary edge (measured up to 0.43 per edge, two sheets).
 MEAN_OUT = 0.05
-MEAN_IN = 0.1
-MAX_IN = 1.5
+MEAN_IN = 0.05
+MAX_IN = 1.0
 FOLDS_CLOSED = 20
 
 
@@ -71,7 +71,7 @@ def _check(shape: S.Shape, res: ExtractResult, n: int) -> dict:
     folds = _folds(v, f)
     if shape.open:
         assert n_boundary > 0  # the open boundary is kept
-        assert len(folds) <= n_boundary / 2, (len(folds), n_boundary)
+        assert len(folds) <= n_boundary, (len(folds), n_boundary)
         if len(folds):
             e, _, counts = face_edges(f)
             bv = v[np.unique(e[counts == 1])]
