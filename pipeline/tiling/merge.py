@@ -32,6 +32,9 @@ from scipy.spatial import cKDTree
 
 from pipeline.tiling.plan import Tile, TilingPlan
 
+# Holes left on a seam with at most this many edges and this perimeter (voxels) are filled.
+HOLE_EDGES = 8
+HOLE_PERIMETER = 4.0
 # Seam vertices closer than this (voxels) become one before the splits.
 MERGE_TOL = 0.1
 # A seam vertex this close (voxels) to the inside of a seam edge splits it.
@@ -232,6 +235,9 @@ def merge_tiles(
     n_dup = len(f) - len(first)
     first = np.sort(first)
     f, ftile = f[first], ftile[first]
+    n_filled = 0
+    if len(parts) > 1:
+        f, ftile, n_filled = _fill_seam_holes(plan, v, f, ftile, eps)
     used, inverse = np.unique(f.ravel(), return_inverse=True)
     v = v[used]
     f = inverse.reshape(-1, 3).astype(np.int64)
@@ -243,6 +249,7 @@ def merge_tiles(
         coincident_vertices=n_coincident,
         degenerate_faces=int(degenerate.sum()),
         duplicate_faces=int(n_dup),
+        seam_holes_filled=int(n_filled),
         boundary_edges=int(len(be)),
         seam_boundary_edges=int(seam.sum()),
     )
@@ -404,6 +411,83 @@ def _split_t_junctions(
     f = np.concatenate([f[~drop], new_faces])
     ftile = np.concatenate([ftile[~drop], new_tile])
     return f, ftile, int(edge_ok.sum())
+
+
+def _fill_seam_holes(
+    plan: TilingPlan,
+    v: np.ndarray,
+    f: np.ndarray,
+    ftile: np.ndarray,
+    eps: float,
+    *,
+    max_edges: int = HOLE_EDGES,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Close the small holes the stitch leaves on a seam: simple boundary loops
+    of at most ``max_edges`` edges, within a voxel of an inner core face, with
+    a perimeter under ``HOLE_PERIMETER`` voxels, fanned from one vertex.
+
+    Loops are walked undirected: two tiles' meshes need not agree on
+    orientation (an unsigned field has none), so the fan's orientation is
+    arbitrary.
+    """
+    be = boundary_edges(f)
+    if len(be) < 3:
+        return f, ftile, 0
+    n = len(v)
+    deg = np.bincount(be.ravel(), minlength=n)
+    be = be[(deg[be[:, 0]] == 2) & (deg[be[:, 1]] == 2)]
+    if len(be) < 3:
+        return f, ftile, 0
+    graph = coo_matrix((np.ones(len(be)), (be[:, 0], be[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    n_comp = label.max() + 1
+    comp_edges = np.bincount(label[be[:, 0]], minlength=n_comp)
+    near = _on_inner_face(plan, v, plan.voxel)
+    comp_far = np.bincount(label[be.ravel()], weights=~near[be.ravel()], minlength=n_comp)
+    length = np.linalg.norm(v[be[:, 1]] - v[be[:, 0]], axis=1)
+    perim = np.bincount(label[be[:, 0]], weights=length, minlength=n_comp)
+    good = (
+        (comp_edges >= 3)
+        & (comp_edges <= max_edges)
+        & (comp_far == 0)
+        & (perim <= HOLE_PERIMETER * plan.voxel)
+    )
+    be = be[good[label[be[:, 0]]]]
+    if len(be) == 0:
+        return f, ftile, 0
+    # the two loop neighbours of every loop vertex
+    both = np.concatenate([be, be[:, ::-1]])
+    both = both[np.argsort(both[:, 0], kind="stable")]
+    nb = np.full((n, 2), -1, dtype=np.int64)
+    nb[both[0::2, 0], 0] = both[0::2, 1]
+    nb[both[1::2, 0], 1] = both[1::2, 1]
+    first = np.full(n_comp, n, dtype=np.int64)
+    np.minimum.at(first, label[be.ravel()], be.ravel())
+    loops = first[first < n]
+    k = comp_edges[label[loops]]
+    ring = np.empty((len(loops), max_edges), dtype=np.int64)
+    ring[:, 0] = loops
+    ring[:, 1] = nb[loops, 0]
+    for j in range(2, max_edges):
+        cur, prev = ring[:, j - 1], ring[:, j - 2]
+        ring[:, j] = np.where(nb[cur, 0] == prev, nb[cur, 1], nb[cur, 0])
+    # owner of the fill: the tile of the core holding the loop's centre
+    inside = np.arange(max_edges)[None, :] < k[:, None]
+    centre = (v[ring] * inside[..., None]).sum(axis=1) / k[:, None]
+    owner = np.ravel_multi_index(
+        np.clip(np.floor(centre / plan.core_size), 0, np.asarray(plan.shape) - 1)
+        .astype(np.int64)
+        .T,
+        plan.shape,
+    )
+    new, new_owner = [], []
+    for j in range(1, max_edges - 1):  # fan (v0, v_j, v_{j+1}) while j + 1 < k
+        use = j + 1 < k
+        if not use.any():
+            break
+        new.append(np.stack([ring[use, 0], ring[use, j], ring[use, j + 1]], axis=1))
+        new_owner.append(owner[use])
+    return np.concatenate([f, *new]), np.concatenate([ftile, *new_owner]), int(len(loops))
 
 
 def _merge_seam_vertices(plan: TilingPlan, v: np.ndarray, f: np.ndarray, eps: float) -> np.ndarray:
