@@ -46,7 +46,7 @@ DEFAULT_MESHES = [
 FAMILIES = ("smooth", "sharp", "boundary", "two_sheet", "noisy")
 
 
-def synthetic_table(pred, n: int, seed: int) -> list[dict]:
+def synthetic_table(pred, n: int, seed: int, pred_bf16=None) -> list[dict]:
     rows = []
     for fam in FAMILIES:
         f, cfg = heldout_config(fam)
@@ -62,6 +62,10 @@ def synthetic_table(pred, n: int, seed: int) -> list[dict]:
                 "quadric": np.abs(quadric_udf(d.queries, d.patches) - d.udf).mean() / r,
             }
         )
+        if pred_bf16 is not None:
+            rows[-1]["net_bf16"] = (
+                np.abs(pred_bf16.predict(d.queries, d.patches) - d.udf).mean() / r
+            )
     return rows
 
 
@@ -80,7 +84,19 @@ def throughput_table(weights, threads: list[int], chunks: list[int], m: int = 32
             t0 = time.perf_counter()
             pred.predict(q, p)
             dt = time.perf_counter() - t0
-            rows.append({"threads": t, "chunk": c, "queries_per_s": m / dt})
+            rows.append({"threads": t, "chunk": c, "precision": "fp32", "queries_per_s": m / dt})
+        pred = load_predictor(weights, device="cpu", precision="bf16")
+        pred.predict(q[:512], p[:512])
+        t0 = time.perf_counter()
+        pred.predict(q, p)
+        rows.append(
+            {
+                "threads": t,
+                "chunk": pred.chunk,
+                "precision": "bf16",
+                "queries_per_s": m / (time.perf_counter() - t0),
+            }
+        )
     torch.set_num_threads(old)
     if torch.cuda.is_available():
         pred = load_predictor(weights, device="cuda")
@@ -158,16 +174,14 @@ def _print(rows: list[dict], title: str) -> None:
         ]
         print("| " + " | ".join(cells) + " |")
     if "net" in keys:
-        n = len(rows)
-        print(
-            "| mean | | "
-            + " | ".join(
-                f"{np.mean([r_[k] for r_ in rows]):.4f}"
-                for k in keys
-                if k in ("net", "plane", "quadric")
-            )
-            + (" |" if n else "")
-        )
+        metric = {"net", "net_bf16", "plane", "quadric"}
+        cells = [
+            f"{np.mean([float(r_[k]) for r_ in rows]):.4f}"
+            if k in metric
+            else ("mean" if i == 0 else "")
+            for i, k in enumerate(keys)
+        ]
+        print("| " + " | ".join(cells) + " |")
 
 
 def main() -> None:
@@ -193,8 +207,9 @@ def main() -> None:
         f"weights {info['weights']} (sha256 {info['sha256'][:12]}), trained {info.get('trained')}"
     )
     if "synthetic" not in skip:
+        bf16 = load_predictor(args.weights, device="cpu", precision="bf16")
         _print(
-            synthetic_table(pred, args.n, args.seed),
+            synthetic_table(pred, args.n, args.seed, bf16),
             f"Synthetic held-out MAE (units of r), {args.n} per family",
         )
     if "speed" not in skip:
