@@ -258,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--recon-tiles", type=int, default=4)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--skip-recon", action="store_true")
+    ap.add_argument("--tiles", type=Path, help="reuse this tiler output (skips the tiler part)")
+    ap.add_argument("--order", default="1,2", help="worker counts to run, in this order")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     a = ap.parse_args(argv)
 
@@ -278,32 +280,34 @@ def main(argv: list[str] | None = None) -> int:
     }
 
     run_dir = CACHE / f"run_{os.getpid()}"
-    print(
-        f"\n## Tiler (streaming, LAZ chunks of 1M) - voxel {a.voxel} m, resolution {a.resolution}"
-    )
-    print("| scan | points | size MB | tiles | tile points | time s | Mpts/s | peak RSS MB |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for path, tag in ((quarter, "quarter"), (scan, "full")):
-        with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-            r = pool.submit(
-                _tiler_job, str(path), str(run_dir / tag), a.voxel, a.resolution
-            ).result()
-        figures[f"tiler_{tag}"] = r
+    tiles_dir = a.tiles if a.tiles is not None else run_dir / "full"
+    if a.tiles is None:
         print(
-            f"| {path.name} | {r['n_read']:,} | {path.stat().st_size / 2**20:.0f} | "
-            f"{r['tiles']} | {r['tile_points']:,} | {r['seconds']:.1f} | "
-            f"{r['n_read'] / r['seconds'] / 1e6:.2f} | {r['rss_mb']:.0f} |"
+            f"\n## Tiler (streaming, LAZ chunks of 1M) - voxel {a.voxel} m, resolution {a.resolution}"
         )
-    full = figures["tiler_full"]
-    print(
-        f"\nplan: {full['shape']} tiles of core {full['core_m']:.2f} m; tiler steps (s): "
-        + ", ".join(f"{k} {v:.1f}" for k, v in full["timings"].items())
-    )
+        print("| scan | points | size MB | tiles | tile points | time s | Mpts/s | peak RSS MB |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        for path, tag in ((quarter, "quarter"), (scan, "full")):
+            with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+                r = pool.submit(
+                    _tiler_job, str(path), str(run_dir / tag), a.voxel, a.resolution
+                ).result()
+            figures[f"tiler_{tag}"] = r
+            print(
+                f"| {path.name} | {r['n_read']:,} | {path.stat().st_size / 2**20:.0f} | "
+                f"{r['tiles']} | {r['tile_points']:,} | {r['seconds']:.1f} | "
+                f"{r['n_read'] / r['seconds'] / 1e6:.2f} | {r['rss_mb']:.0f} |"
+            )
+        full = figures["tiler_full"]
+        print(
+            f"\nplan: {full['shape']} tiles of core {full['core_m']:.2f} m; tiler steps (s): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in full["timings"].items())
+        )
 
     if not a.skip_recon:
         from pipeline.tiling.tiler import TileManifest
 
-        man = TileManifest.load(run_dir / "full")
+        man = TileManifest.load(tiles_dir)
         names = connected_subset(man, a.recon_tiles)
         print(
             f"\n## Reconstruction of {len(names)} neighbouring tiles (of {len(man.tiles)}; "
@@ -315,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print("|---:|---:|---:|---:|---:|---:|---:|")
         runs = []
-        for w in (1, 2):
+        for w in (int(x) for x in a.order.split(",")):
             r = run_tiles(man.directory, names, w, a.resolution, a.device, run_dir / f"meshes_w{w}")
             runs.append(r)
             pts = sum(t["n_points"] for t in r["tiles"])
@@ -326,10 +330,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{max(t['rss_mb'] for t in r['tiles']):.0f} |"
             )
         figures["recon"] = runs
-        print("\nper tile (1 worker):")
+        ref = next((r for r in runs if r["workers"] == 1), runs[0])
+        print(f"\nper tile ({ref['workers']} worker(s)):")
         print("| tile | points | s | patch | udf | extract | faces |")
         print("|---|---:|---:|---:|---:|---:|---:|")
-        for t in runs[0]["tiles"]:
+        for t in ref["tiles"]:
             tm = t["timings"]
             print(
                 f"| {t['name']} | {t['n_points']:,} | {t['seconds']:.1f} | "
@@ -346,9 +351,9 @@ def main(argv: list[str] | None = None) -> int:
                 t["n_points"],
                 t["seconds"],
                 1,
-                run_dir / "meshes_w1" / f"{t['name']}.mesh.npz",
+                run_dir / f"meshes_w{ref['workers']}" / f"{t['name']}.mesh.npz",
             )
-            for t in runs[0]["tiles"]
+            for t in ref["tiles"]
         ]
         merged = merge_tile_results(man, res)
         ms = time.perf_counter() - t0
@@ -362,11 +367,11 @@ def main(argv: list[str] | None = None) -> int:
             f"\nmerge of those tiles: {ms:.1f} s, {len(merged.faces):,} faces; open edges on "
             f"seams between two reconstructed tiles: {inner} (seam vertices there: {seam_v})"
         )
-        per_tile = np.mean([t["seconds"] for t in runs[0]["tiles"]])
+        per_tile = np.mean([t["seconds"] for t in ref["tiles"]])
         est = len(man.tiles) * per_tile
         print(
-            f"\nwhole scan estimate at 1 worker: {len(man.tiles)} tiles x {per_tile:.0f} s "
-            f"= {est / 3600:.1f} h (+ tiler {full['seconds']:.0f} s); the most populated "
+            f"\nwhole scan estimate at {ref['workers']} worker(s): {len(man.tiles)} tiles x "
+            f"{per_tile:.0f} s = {est / 3600:.1f} h plus the tiler; the most populated "
             "tiles were measured, so this is an upper estimate"
         )
     if a.json:
