@@ -65,6 +65,7 @@ def _run(path: Path, gt, opts: R.ReconstructOptions, *, patch_only: bool) -> dic
     row = {
         "mode": opts.mode,
         "thr": "-" if opts.mode == "baseline" else str(opts.refine_threshold),
+        "fill": "-" if opts.mode == "baseline" else opts.fill,
         "t_patch": rep["timings"]["read"] + rep["timings"]["patch"],
         "t_udf": rep["timings"]["udf"],
         "t_extract": rep["timings"]["extract"],
@@ -89,6 +90,7 @@ def _fmt(rows: list[dict], *, patch_only: bool) -> str:
         "cpu s" if patch_only else "cpu total s",
         "mode",
         "thr",
+        "fill",
         "patch s",
         "udf s",
         "extract s",
@@ -107,6 +109,7 @@ def _fmt(rows: list[dict], *, patch_only: bool) -> str:
             f"{r['cpu_total']:.2f}",
             r["mode"],
             r["thr"],
+            r.get("fill", "-"),
             f"{r['t_patch']:.2f}",
             "" if patch_only else f"{r['t_udf']:.1f}",
             "" if patch_only else f"{r['t_extract']:.1f}",
@@ -138,6 +141,14 @@ def main(argv: list[str] | None = None) -> int:
         default=["0.05"],
         help="adaptive refine thresholds to compare ('none' = no refinement)",
     )
+    ap.add_argument(
+        "--fills",
+        nargs="+",
+        default=["paper"],
+        choices=list(R.FILL_RULES),
+        help="adaptive fill rules to compare (each with every threshold)",
+    )
+    ap.add_argument("--iso", type=float, default=None, help="extraction iso in fine spacings")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--patch-only", action="store_true", help="stub the network and extractor")
     ap.add_argument("--device", default="auto")
@@ -172,13 +183,18 @@ def main(argv: list[str] | None = None) -> int:
                 except R.ReconstructionError:
                     pass
             for thr in thresholds:
-                o = R.ReconstructOptions(
-                    resolution=args.resolution, refine_threshold=thr, device=args.device
-                )
-                rows.append(_run(path, gt, o, patch_only=args.patch_only))
+                for fill in args.fills:
+                    o = R.ReconstructOptions(
+                        resolution=args.resolution,
+                        refine_threshold=thr,
+                        device=args.device,
+                        fill=fill,
+                        iso=args.iso,
+                    )
+                    rows.append(_run(path, gt, o, patch_only=args.patch_only))
             if not args.no_baseline:
                 o = R.ReconstructOptions(
-                    mode="baseline", resolution=args.resolution, device=args.device
+                    mode="baseline", resolution=args.resolution, device=args.device, iso=args.iso
                 )
                 rows.append(_run(path, gt, o, patch_only=args.patch_only))
             summary[name] = rows
@@ -207,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(n_rows):
             col = [rows[i] for rows in summary.values()]
             m = {k: float(np.mean([c[k] for c in col])) for k in keys}
-            m.update(mode=col[0]["mode"], thr=col[0]["thr"], seconds={})
+            m.update(mode=col[0]["mode"], thr=col[0]["thr"], fill=col[0]["fill"], seconds={})
             m["evaluated"] = int(round(m["evaluated"]))
             m["filled"] = int(round(m["filled"]))
             m["refined"] = int(round(m["refined"]))

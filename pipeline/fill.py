@@ -6,13 +6,35 @@ centre of a coarse face, with three the centre of a coarse cell. Filling in that
 order, each from the values the previous step produced, reproduces any field that
 is linear along the grid axes exactly (a mean of symmetric neighbours), and costs
 a few strided array operations instead of network evaluations.
+
+Two rules (``rule=``):
+
+``"paper"``
+    The seed paper's: a site is the mean of its neighbours of the previous kind.
+    Exact for linear fields, but a UDF has a kink (a V) at the surface, so where
+    the zero set passes between the two ends the mean overestimates the distance
+    by up to one coarse half-cell; most near-surface fine sites are filled, so the
+    filled field has a positive floor and ripples exactly where the extractor looks.
+``"kink"``
+    Along each odd axis, where the two ends are close enough to the surface for
+    the zero set to pass between them (sum of the two values below the spacing
+    of the ends, times ``gate``: a 1-Lipschitz distance cannot be smaller), the
+    value is the **larger of the two one-sided linear extrapolations** from the
+    outer neighbours (at +-3 fine spacings): for |c (x - x0)| with the kink x0
+    between the ends, the extrapolation from the side the site is on is exact and
+    the other one is negative, and on one side of the surface both are exact. The
+    estimate is clipped to what a 1-Lipschitz field allows (within one fine
+    spacing of each end) and to >= 0; elsewhere, or without both outer
+    neighbours, the mean is kept. Exact for linear fields too.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fill_grid", "scatter_values"]
+__all__ = ["FILL_RULES", "fill_grid", "scatter_values"]
+
+FILL_RULES = ("paper", "kink")
 
 
 def scatter_values(
@@ -48,13 +70,65 @@ def _sl(parity: tuple[int, int, int], shift: tuple[int, int, int] = (0, 0, 0)) -
     return tuple(out)
 
 
-def fill_grid(grid: np.ndarray, known: np.ndarray) -> int:
+def _shift(a: np.ndarray, axis: int, step: int, pad: float | bool) -> np.ndarray:
+    """``a`` moved by one slot along ``axis`` (out[k] = a[k - step]), ``pad`` entering."""
+    out = np.empty_like(a)
+    src = [slice(None)] * 3
+    dst = [slice(None)] * 3
+    edge = [slice(None)] * 3
+    if step > 0:
+        dst[axis], src[axis], edge[axis] = slice(1, None), slice(0, -1), slice(0, 1)
+    else:
+        dst[axis], src[axis], edge[axis] = slice(0, -1), slice(1, None), slice(-1, None)
+    out[tuple(dst)] = a[tuple(src)]
+    out[tuple(edge)] = pad
+    return out
+
+
+def _axis_estimate(
+    grid: np.ndarray, known: np.ndarray, par: tuple, axis: int, rule: str, h: float, gate: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Estimate and availability of the ``par`` sites from their neighbours along ``axis``."""
+    m1 = tuple(-1 if b == axis else 0 for b in range(3))
+    p1 = tuple(1 if b == axis else 0 for b in range(3))
+    lo = grid[_sl(par, m1)].astype(np.float64)
+    hi = grid[_sl(par, p1)].astype(np.float64)
+    ok = known[_sl(par, m1)] & known[_sl(par, p1)]
+    est = 0.5 * (lo + hi)
+    if rule == "paper":
+        return est, ok
+    klo, khi = known[_sl(par, m1)], known[_sl(par, p1)]
+    lo3 = _shift(lo, axis, 1, 0.0)  # the neighbour 3 fine spacings below
+    hi3 = _shift(hi, axis, -1, 0.0)
+    both = ok & _shift(klo, axis, 1, False) & _shift(khi, axis, -1, False)
+    near = both & (lo + hi < gate * 2.0 * h)
+    if near.any():
+        ext = np.maximum(lo + 0.5 * (lo - lo3), hi + 0.5 * (hi - hi3))
+        lower = np.maximum(np.maximum(lo, hi) - h, 0.0)
+        upper = np.minimum(lo, hi) + h
+        consistent = lower <= upper
+        kinked = np.clip(ext, lower, upper)
+        use = near & consistent
+        est[use] = kinked[use]
+    return est, ok
+
+
+def fill_grid(
+    grid: np.ndarray,
+    known: np.ndarray,
+    *,
+    rule: str = "paper",
+    spacing: float | None = None,
+    gate: float = 1.25,
+) -> int:
     """Fill, in place, the unknown sites whose needed neighbours are known.
 
-    Edge midpoints take the mean of their 2 coarse ends, face centres the mean of
-    their 4 edge midpoints, cell centres the mean of their 6 face centres; a site
-    is filled only if all its neighbours of the previous kind are known (evaluated
-    or filled). Evaluated values are never overwritten.
+    Edge midpoints come from their 2 coarse ends, face centres from their 4 edge
+    midpoints, cell centres from their 6 face centres; a site is filled only if all
+    its neighbours of the previous kind are known (evaluated or filled). Evaluated
+    values are never overwritten. With ``rule="paper"`` each is the mean; with
+    ``rule="kink"`` each odd axis gives a kink-aware 1-D estimate (module
+    docstring) and the site takes the mean of those over its odd axes.
 
     Parameters
     ----------
@@ -62,6 +136,13 @@ def fill_grid(grid: np.ndarray, known: np.ndarray) -> int:
         Values; unknown sites hold anything (typically the far value).
     known : (n, n, n) bool
         Evaluated sites; updated with the filled ones.
+    rule : {"paper", "kink"}
+    spacing : float, optional
+        The fine-grid spacing in the units of ``grid`` (required by "kink").
+    gate : float
+        "kink" is used where the two ends sum to less than ``gate`` times their
+        distance (1 = exactly where a 1-Lipschitz field can have its kink between
+        them; a little more absorbs the network's error).
 
     Returns
     -------
@@ -76,6 +157,11 @@ def fill_grid(grid: np.ndarray, known: np.ndarray) -> int:
         raise ValueError(
             f"the fine grid needs an odd n (coarse sites at even indices), got {grid.shape[0]}"
         )
+    if rule not in FILL_RULES:
+        raise ValueError(f"rule must be one of {', '.join(FILL_RULES)}, got {rule!r}")
+    if rule == "kink" and not (spacing is not None and spacing > 0):
+        raise ValueError(f"rule 'kink' needs the grid spacing > 0, got {spacing}")
+    h = float(spacing or 0.0)
     filled = 0
     for n_odd in (1, 2, 3):
         parities = [p for p in np.ndindex(2, 2, 2) if sum(p) == n_odd]
@@ -85,14 +171,12 @@ def fill_grid(grid: np.ndarray, known: np.ndarray) -> int:
             acc = np.zeros(grid[tgt].shape, dtype=np.float64)
             ok = ~known[tgt]
             for a in axes:
-                for s in (-1, 1):
-                    shift = tuple(s if b == a else 0 for b in range(3))
-                    src = _sl(par, shift)
-                    acc += grid[src]
-                    ok &= known[src]
+                est, avail = _axis_estimate(grid, known, par, a, rule, h, gate)
+                acc += est
+                ok &= avail
             if ok.any():
                 view = grid[tgt]
-                view[ok] = (acc[ok] / (2 * len(axes))).astype(grid.dtype)
+                view[ok] = (acc[ok] / len(axes)).astype(grid.dtype)
                 kview = known[tgt]
                 kview[ok] = True
                 filled += int(ok.sum())

@@ -36,10 +36,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .curvature import neighbourhood_variation
-from .fill import fill_grid, scatter_values
+from .fill import FILL_RULES, fill_grid, scatter_values
 from .io import PointCloud, PointCloudError, read_points
 from .meshio import save_mesh
 from .normalise import fit_unit_cube
+from .outliers import MODES as OUTLIER_MODES
+from .outliers import find_outliers
 from .patches import build_patches
 from .queries import (
     Grid,
@@ -112,6 +114,13 @@ class ReconstructOptions:
         Run the extractor's min-cut to one layer (open surfaces).
     seed : int
         Seed of the random patch subsampling.
+    outliers : {"auto", "off"}
+        "auto" drops stray points after normalisation (:mod:`pipeline.outliers`,
+        docs/outliers.md) and refits the unit cube to the rest; "off" keeps all.
+    fill : {"paper", "kink"}
+        Rule filling the unevaluated fine sites (:mod:`pipeline.fill`): the
+        paper's means, or the kink-aware estimate near the zero set
+        (docs/adaptive.md has the comparison).
     """
 
     mode: str = "adaptive"
@@ -129,6 +138,8 @@ class ReconstructOptions:
     iso: float | None = None
     cut: bool = True
     seed: int = 0
+    outliers: str = "auto"
+    fill: str = "paper"
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad option."""
@@ -145,6 +156,12 @@ class ReconstructOptions:
             raise ValueError(f"gather_k must be > min_neighbours, got {self.gather_k}")
         if not 0 < self.s_min <= 1 <= self.s_max:
             raise ValueError(f"need 0 < s_min <= 1 <= s_max, got {self.s_min}, {self.s_max}")
+        if self.fill not in FILL_RULES:
+            raise ValueError(f"fill must be one of {', '.join(FILL_RULES)}, got {self.fill!r}")
+        if self.outliers not in OUTLIER_MODES:
+            raise ValueError(
+                f"outliers must be one of {', '.join(OUTLIER_MODES)}, got {self.outliers!r}"
+            )
         if self.iso is not None and not self.iso > 0:
             raise ValueError(f"iso must be > 0 or None, got {self.iso}")
 
@@ -360,6 +377,15 @@ def reconstruct(
     t_patch = time.perf_counter()
     unit = fit_unit_cube(pc.points)
     pts = unit.forward(pc.points)
+    n_outliers, outlier_stats = 0, {"mode": o.outliers}
+    if o.outliers == "auto":  # stray points make blobs; the cube is refit without them
+        t = time.perf_counter()
+        found_out = find_outliers(pts)
+        if found_out.n_dropped and found_out.keep.sum() >= MIN_POINTS:
+            n_outliers = found_out.n_dropped
+            unit = fit_unit_cube(pc.points[found_out.keep])
+            pts = unit.forward(pc.points[found_out.keep])
+        outlier_stats.update(found_out.summary(), seconds=time.perf_counter() - t)
     grid = Grid.for_resolution(o.resolution)
     tree = cKDTree(pts)
     build = _adaptive_queries if o.mode == "adaptive" else _baseline_queries
@@ -415,7 +441,7 @@ def reconstruct(
     if len(sites) == 0:
         raise ReconstructionError(f"{pc.source}: no query could be evaluated")
     udf, known = scatter_values(grid.shape, sites, values, far=FAR)
-    n_filled = fill_grid(udf, known) if o.mode == "adaptive" else 0
+    n_filled = fill_grid(udf, known, rule=o.fill, spacing=grid.h) if o.mode == "adaptive" else 0
     udf_time += time.perf_counter() - t
     timings["patch"] = patch_time
     timings["udf"] = udf_time
@@ -443,6 +469,7 @@ def reconstruct(
             "points_read": int(pc.n_read),
             "points_dropped_nonfinite": int(pc.n_nonfinite),
             "points_dropped_duplicate": int(pc.n_duplicates),
+            "points_dropped_outliers": int(n_outliers),
             "queries_evaluated": int(len(sites)),
             "queries_filled": int(n_filled),
             "vertices": int(len(vertices)),
@@ -453,6 +480,7 @@ def reconstruct(
         "stages": _jsonable(
             {
                 **q.stages,
+                "outliers": outlier_stats,
                 "seconds": q.seconds,
                 "grid": {"n": grid.n, "lo": grid.lo, "hi": grid.hi, "h": grid.h},
                 "offset": pc.offset.tolist(),

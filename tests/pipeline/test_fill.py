@@ -52,3 +52,59 @@ def test_scatter_and_invalid():
     assert g.ravel()[0] == 1 and g.ravel()[26] == 2 and g.ravel()[5] == 10 and k.sum() == 2
     with pytest.raises(ValueError, match="odd"):
         fill_grid(np.zeros((4, 4, 4)), np.zeros((4, 4, 4), bool))
+
+
+def _distance_fields(n):
+    """Exact unsigned distances to a tilted plane and to a sphere on an n^3 unit grid."""
+    x = np.arange(n) / (n - 1)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    nrm = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
+    plane = np.abs(nrm[0] * X + nrm[1] * Y + nrm[2] * Z - 0.52)
+    sphere = np.abs(np.sqrt((X - 0.5) ** 2 + (Y - 0.48) ** 2 + (Z - 0.51) ** 2) - 0.3)
+    return {"plane": plane, "sphere": sphere}
+
+
+@pytest.mark.parametrize("shape", ["plane", "sphere"])
+def test_kink_fill_beats_the_paper_rule_near_the_surface(shape):
+    # a UDF's kink at the zero set: the mean of two ends on opposite sides
+    # overestimates; the kink rule is exact on a plane and better on a sphere
+    n = 33
+    h = 1.0 / (n - 1)
+    truth = _distance_fields(n)[shape]
+    inner = np.zeros((n, n, n), bool)
+    inner[3:-3, 3:-3, 3:-3] = True  # away from the border (no outer neighbours there)
+    near = inner & (truth < 2 * h)
+    err = {}
+    for rule in ("paper", "kink"):
+        known = np.zeros((n, n, n), bool)
+        known[::2, ::2, ::2] = True
+        grid = np.where(known, truth, 10.0).astype(np.float32)
+        fill_grid(grid, known, rule=rule, spacing=h)
+        assert known.all()
+        err[rule] = np.abs(grid - truth)[near]
+    # measured: paper mean 0.13 h / 0.155 h, max 0.81 h / 0.95 h
+    assert err["paper"].mean() > 0.1 * h
+    if shape == "plane":
+        assert err["kink"].max() < 1e-5
+    else:  # measured mean 0.086 h, max 0.62 h
+        assert err["kink"].mean() < 0.65 * err["paper"].mean()
+        assert err["kink"].max() < 0.75 * err["paper"].max()
+
+
+def test_kink_fill_keeps_linear_fields():
+    n = 17
+    truth = _linear(n) + 3.0  # positive, as distances are
+    for h in (0.01, 10.0):  # the gate never / always opens: both are exact on a line
+        known = np.zeros((n, n, n), bool)
+        known[::2, ::2, ::2] = True
+        grid = np.where(known, truth, 10.0).astype(np.float32)
+        fill_grid(grid, known, rule="kink", spacing=h)
+        np.testing.assert_allclose(grid, truth, atol=1e-6)
+
+
+def test_kink_fill_needs_a_spacing_and_a_known_rule():
+    g, k = np.zeros((5, 5, 5)), np.zeros((5, 5, 5), bool)
+    with pytest.raises(ValueError, match="spacing"):
+        fill_grid(g, k, rule="kink")
+    with pytest.raises(ValueError, match="rule"):
+        fill_grid(g, k, rule="cubic", spacing=0.1)
