@@ -39,6 +39,12 @@ def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--iso", type=float, default=None, help="extraction iso-value in grid spacings")
     p.add_argument("--no-cut", action="store_true", help="skip the min-cut to one layer")
+    p.add_argument(
+        "--outliers",
+        choices=("auto", "off"),
+        default="auto",
+        help="drop stray points before patching (auto, the default) or keep them all (off)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p
@@ -54,6 +60,7 @@ def _options(args: argparse.Namespace) -> Any:
         weights=args.weights,
         iso=args.iso,
         cut=not args.no_cut,
+        outliers=args.outliers,
     )
     if args.r0 is not None:
         o.r0 = args.r0
