@@ -97,6 +97,13 @@ def _run(args: argparse.Namespace) -> int:
             for key in ("not_run", "machine", "git", "command"):
                 if key in meta:
                     cfg.extra[key] = meta[key]
+            if rec.get("partial"):
+                # the run was cut off: the blocks it never finished are "not run"
+                done = {(r["variant"], r["shape"]) for r in rec["records"]}
+                cfg.extra["not_run"] = [
+                    (v, s) for v in cfg.variants for s in rec["floors"] if (v, s) not in done
+                ]
+                cfg.extra["interrupted"] = True
             write_report(
                 cfg,
                 rec["records"],

@@ -397,7 +397,8 @@ def _not_run_lines(not_run) -> list[str]:
         by.setdefault(variant, []).append(shape)
     parts = [f"`{v}`: {len(s)} shapes ({', '.join(s)})" for v, s in by.items()]
     return [
-        "**Not run** (time budget spent; not failures, nothing attempted): " + "; ".join(parts),
+        "**Not run** (time budget spent or run cut off; not failures, no result recorded): "
+        + "; ".join(parts),
         "",
     ]
 
