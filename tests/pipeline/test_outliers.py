@@ -172,3 +172,18 @@ def test_reconstruct_counts_and_option(monkeypatch):
     assert np.abs(np.linalg.norm(on.vertices, axis=1) - 0.5).max() < 0.08
     with pytest.raises(ValueError, match="outliers must be"):
         R.ReconstructOptions(outliers="on").validate()
+
+
+def test_cli_flag_reaches_the_options():
+    import argparse
+
+    from pipeline.cli import reconstruct as cli
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    p = cli.add_parser(sub, "reconstruct")
+    assert cli._options(p.parse_args(["in.ply", "-o", "o.ply"])).outliers == "auto"
+    assert (
+        cli._options(p.parse_args(["in.ply", "-o", "o.ply", "--outliers", "off"])).outliers == "off"
+    )
+    with pytest.raises(SystemExit):
+        p.parse_args(["in.ply", "-o", "o.ply", "--outliers", "on"])
