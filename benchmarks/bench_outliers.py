@@ -61,7 +61,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shapes", nargs="+", default=["spot", "fandisk", "trimesh_wallhole"])
     ap.add_argument("--variants", nargs="+", default=["outliers", "noisy", "sparse"])
-    ap.add_argument("--modes", nargs="+", default=["adaptive", "baseline"])
+    ap.add_argument(
+        "--modes",
+        nargs="*",
+        choices=("adaptive", "baseline"),
+        default=["adaptive", "baseline"],
+        help="none: only the filter's statistics (planted found, missed distances)",
+    )
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--json", type=Path, default=None, help="append records here as they finish")
@@ -70,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     rows: list[dict] = []
+    missed_rows: list[str] = []
     print(
         "| shape | variant | mode | filter | dropped | planted found | CD | F1@.005 | F1@.01 "
         "| NC | comps | evals | s |"
@@ -86,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             if variant == "outliers":  # the moved points: where outliers differs from noisy
                 planted = np.any(sample_input(gt, "noisy") != pts, axis=1)
                 found_share = f"{(~found.keep & planted).sum() / planted.sum():.2f}"
+                missed_rows.append(_missed(shape, gt, pts, planted, found.keep, a.resolution))
             for mode in a.modes:
                 off = _run(pts, gt, mode=mode, res=a.resolution, outliers="off")
                 on = (
@@ -127,7 +135,31 @@ def main(argv: list[str] | None = None) -> int:
                         flush=True,
                     )
     _means(rows)
+    if missed_rows:
+        print(
+            "\n| shape | planted | found | missed | missed: median / p90 distance to GT "
+            "| missed beyond r0 |"
+        )
+        print("|---|---|---|---|---|---|")
+        print("\n".join(missed_rows))
     return 0
+
+
+def _missed(shape: str, gt, pts, planted, keep, resolution: int) -> str:
+    """How far the planted outliers the filter kept lie from the GT surface."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.metrics import sample_surface
+
+    dense = sample_surface(gt.vertices, gt.faces, 300_000, seed=5)[0]
+    missed = planted & keep
+    d, _ = cKDTree(dense).query(pts[missed], workers=-1)
+    r0 = 0.018 * 256 / resolution
+    q50, q90 = np.quantile(d, [0.5, 0.9]) if len(d) else (0.0, 0.0)
+    return (
+        f"| {shape} | {planted.sum()} | {(planted & ~keep).sum()} | {missed.sum()} | "
+        f"{q50:.3f} / {q90:.3f} | {(d > r0).sum()} (r0 = {r0:.3f}) |"
+    )
 
 
 def _means(rows: list[dict]) -> None:
