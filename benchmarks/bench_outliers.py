@@ -30,6 +30,7 @@ from pipeline.metrics import load_gt, mesh_metrics, normalise_gt, sample_input  
 from pipeline.outliers import find_outliers  # noqa: E402
 
 MESHES = Path("/work/shared/data/meshes")
+SCANS = Path("/work/shared/data/scans")
 
 
 def _components(faces: np.ndarray) -> int:
@@ -71,7 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--json", type=Path, default=None, help="append records here as they finish")
+    ap.add_argument("--scans", action="store_true", help="only the kept share on data/scans")
     a = ap.parse_args(argv)
+    if a.scans:
+        return _scans()
     import torch
 
     torch.set_num_threads(a.threads)
@@ -142,6 +146,27 @@ def main(argv: list[str] | None = None) -> int:
         )
         print("|---|---|---|---|---|---|")
         print("\n".join(missed_rows))
+    return 0
+
+
+def _scans() -> int:
+    """Points the filter drops on every real scan (unit cube, default knobs)."""
+    from pipeline.io import read_points
+    from pipeline.normalise import fit_unit_cube
+
+    print("| scan | points | dropped | % | filter s |")
+    print("|---|---|---|---|---|")
+    for f in sorted(SCANS.iterdir()):
+        pc = read_points(f)
+        pts = fit_unit_cube(pc.points).forward(pc.points)
+        t = time.perf_counter()
+        r = find_outliers(pts)
+        dt = time.perf_counter() - t
+        print(
+            f"| {f.name} | {len(pts):,} | {r.n_dropped:,} | "
+            f"{100 * r.n_dropped / len(pts):.2f} | {dt:.2f} |",
+            flush=True,
+        )
     return 0
 
 
