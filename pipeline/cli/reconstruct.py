@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.meshio import MESH_SUFFIXES
+from pipeline.tiling.cli import add_tiling_arguments, run_tiled
 
 
 def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
@@ -46,6 +47,7 @@ def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
         help="drop stray points before patching (auto, the default) or keep them all (off)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_tiling_arguments(p)
     p.set_defaults(func=run)
     return p
 
@@ -85,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return _fail(str(exc), 2)
     bar = None if args.quiet else _bar()
+    if args.voxel is not None:
+        return run_tiled(args, options, bar)
     try:
         result = reconstruct(args.input, options, progress=bar, gt=args.gt)
     except PointCloudError as exc:
