@@ -41,6 +41,12 @@ def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
     p.add_argument("--iso", type=float, default=None, help="extraction iso-value in grid spacings")
     p.add_argument("--no-cut", action="store_true", help="skip the min-cut to one layer")
     p.add_argument(
+        "--fill",
+        choices=("paper", "kink"),
+        default=None,
+        help="rule for the unevaluated fine sites (adaptive): kink-aware or the paper's means",
+    )
+    p.add_argument(
         "--outliers",
         choices=("auto", "off"),
         default="auto",
@@ -64,6 +70,8 @@ def _options(args: argparse.Namespace) -> Any:
         cut=not args.no_cut,
         outliers=args.outliers,
     )
+    if args.fill is not None:
+        o.fill = args.fill
     if args.r0 is not None:
         o.r0 = args.r0
     if args.refine_threshold is not None:

@@ -92,6 +92,38 @@ def test_adaptive_vs_baseline_counts(standins):
         assert abs(np.median(r) - 0.5) < 0.02  # the iso-surface hugs the sphere
 
 
+def test_kink_fill_is_closer_to_the_exact_udf_near_the_surface(standins, monkeypatch):
+    # the stand-in network is the UDF of the cloud: compare the filled sites of
+    # both rules with the distance to the sphere where it is under 2 fine spacings
+    from pipeline.normalise import fit_unit_cube
+    from pipeline.queries import Grid
+
+    _, pts = sphere(15000)
+    grids = {}
+    for rule in ("paper", "kink"):
+
+        def keep(udf, bounds, rule=rule, **kw):
+            grids[rule] = udf.copy()
+            return marching_cubes(udf, bounds, **kw)
+
+        monkeypatch.setattr(R, "_extract", keep)
+        res = R.reconstruct(
+            PointCloud.from_array(pts), R.ReconstructOptions(resolution=RES, fill=rule)
+        )
+        assert res.report["options"]["fill"] == rule
+    grid = Grid.for_resolution(RES)
+    unit = fit_unit_cube(pts)
+    centre, rim = unit.forward(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]))
+    xyz = grid.xyz(np.arange(grid.n**3)).reshape(*grid.shape, 3)
+    exact = np.abs(np.linalg.norm(xyz - centre, axis=-1) - np.linalg.norm(rim - centre))
+    filled = (grids["paper"] < R.FAR) & (grids["paper"] != grids["kink"])
+    near = filled & (exact < 2 * grid.h)
+    assert near.sum() > 1000
+    err = {r: float(np.abs(g[near] - exact[near]).mean()) for r, g in grids.items()}
+    # measured at RES 64 (h = 0.0187): paper 0.30 h, kink 0.15 h (0.51 of it)
+    assert err["kink"] < 0.7 * err["paper"], err
+
+
 def test_refinement_adds_sites_where_sigma_is_high(standins):
     gt = trimesh.creation.box(extents=(0.8, 0.8, 0.8))
     pts, _ = sample_surface(gt.vertices, gt.faces, 8000, seed=0)

@@ -107,3 +107,14 @@ def test_every_shared_scan_completes(tmp_path, path):
     assert code == 0
     rep = json.loads(out.with_suffix(".json").read_text())
     assert rep["counts"]["faces"] > 0 and out.stat().st_size > 0
+
+
+def test_fill_option_reaches_the_report(standins, tmp_path):
+    _, pts = sphere(3000)
+    np.save(tmp_path / "s.npy", pts)
+    out = tmp_path / "s.ply"
+    args = ["reconstruct", str(tmp_path / "s.npy"), "-o", str(out), "--resolution", "32"]
+    assert main([*args, "--fill", "paper", "--quiet"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["options"]["fill"] == "paper"
+    assert main([*args, "--fill", "kink", "--quiet"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["options"]["fill"] == "kink"
