@@ -92,7 +92,7 @@ def throughput_table(weights, threads: list[int], chunks: list[int], m: int = 32
         rows.append(
             {
                 "threads": t,
-                "chunk": pred.chunk,
+                "chunk": pred.chunk or "auto",
                 "precision": "bf16",
                 "queries_per_s": m / (time.perf_counter() - t0),
             }
@@ -108,7 +108,7 @@ def throughput_table(weights, threads: list[int], chunks: list[int], m: int = 32
         rows.append(
             {
                 "threads": torch.cuda.get_device_name(),
-                "chunk": pred.chunk,
+                "chunk": pred.chunk or "auto",
                 "queries_per_s": m / (time.perf_counter() - t0),
             }
         )

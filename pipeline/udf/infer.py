@@ -55,10 +55,10 @@ class UDFPredictor:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.device = resolve_device(device) if isinstance(device, str) else device
         self.model = model.to(self.device).eval()
-        # small chunks keep the (chunk * K, width) activations in cache on CPU
-        # (about 2x faster than 8192, benchmarks/bench_udf.py); big ones feed a GPU
-        if chunk is None:
-            chunk = 16384 if self.device.type == "cuda" else 512
+        # None: per call, 16384 on CUDA; on CPU 512 with one torch thread (keeps the
+        # (chunk * K, width) activations in cache) and 8192 with more (small chunks
+        # then spend their time in thread sync: 512 -> 8192 was 512 -> 1968 q/s on
+        # the loaded 2-core machine, benchmarks/bench_udf.py)
         self.chunk = chunk
         self.precision = precision
         self.k = model.config.k
@@ -70,10 +70,15 @@ class UDFPredictor:
             "sha256": None,
             **(info or {}),
             "device": str(self.device),
-            "chunk": chunk,
+            "chunk": chunk or "auto",
             "precision": precision,
             "k": self.k,
         }
+
+    def _auto_chunk(self) -> int:
+        if self.device.type == "cuda":
+            return 16384
+        return 512 if torch.get_num_threads() == 1 else 8192
 
     def predict(
         self,
@@ -106,12 +111,13 @@ class UDFPredictor:
             )
         m = q.shape[0]
         out = np.empty(m, dtype=np.float32)
+        chunk = self.chunk or self._auto_chunk()
         autocast = torch.autocast(
             self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
         )
         with torch.inference_mode(), autocast:
-            for start in range(0, m, self.chunk):
-                stop = min(start + self.chunk, m)
+            for start in range(0, m, chunk):
+                stop = min(start + chunk, m)
                 qt = torch.from_numpy(q[start:stop]).to(self.device)
                 pt = torch.from_numpy(p[start:stop]).to(self.device)
                 qn, pn, scale = normalise_patches(qt, pt)
@@ -141,7 +147,8 @@ def load_predictor(
     device : str
         ``"auto"`` (CUDA when present, else CPU), ``"cpu"`` or ``"cuda[:i]"``.
     chunk : int
-        Queries per forward pass; default 512 on CPU (cache-sized), 16384 on CUDA.
+        Queries per forward pass; default: 16384 on CUDA, on CPU 512 with one torch
+        thread (cache-sized) and 8192 with more.
     precision : {"fp32", "bf16"}
         ``"bf16"`` runs the matrix products under bfloat16 autocast (faster on CPUs
         with bf16 units; the normalisation and the geometric fits stay fp32).
