@@ -117,10 +117,10 @@ class ReconstructOptions:
     outliers : {"auto", "off"}
         "auto" drops stray points after normalisation (:mod:`pipeline.outliers`,
         docs/outliers.md) and refits the unit cube to the rest; "off" keeps all.
-    fill : {"paper", "kink"}
+    fill : {"kink", "paper"}
         Rule filling the unevaluated fine sites (:mod:`pipeline.fill`): the
-        paper's means, or the kink-aware estimate near the zero set
-        (docs/adaptive.md has the comparison).
+        kink-aware estimate near the zero set (default: it closes most of the gap
+        to the baseline, docs/adaptive.md) or the paper's means.
     """
 
     mode: str = "adaptive"
@@ -139,7 +139,7 @@ class ReconstructOptions:
     cut: bool = True
     seed: int = 0
     outliers: str = "auto"
-    fill: str = "paper"
+    fill: str = "kink"
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad option."""
