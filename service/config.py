@@ -39,6 +39,7 @@ class Settings(BaseSettings):
     visibility_timeout_s: int = 6 * 3600
     job_time_limit_s: int = 3 * 3600
     heartbeat_ttl_s: float = 30.0
+    hard_cancel: bool = False
     recovery_interval_s: float = 15.0
     progress_write_interval_s: float = 2.0
     storage_retries: int = 5

@@ -52,8 +52,11 @@ class _Heartbeat(threading.Thread):
     takes effect at its next Python bytecode (after the current C call).
     """
 
-    def __init__(self, live, job_id: str, token: str, ttl: float, *, poll: float = 0.25) -> None:
+    def __init__(
+        self, live, job_id: str, token: str, ttl: float, *, poll: float = 0.25, inject: bool = True
+    ) -> None:
         super().__init__(daemon=True, name=f"heartbeat-{job_id}")
+        self.inject = inject  # False: only flag the loss; the progress callback stops the job
         self.live, self.job_id, self.token, self.ttl = live, job_id, token, ttl
         self.poll = min(poll, ttl / 3)
         self.target = threading.get_ident()  # the thread that runs the job
@@ -79,6 +82,8 @@ class _Heartbeat(threading.Thread):
                 log.warning("heartbeat for %s failed", self.job_id, exc_info=True)
 
     def _inject(self, exc: type[BaseException]) -> None:
+        if not self.inject:
+            return
         with self.lock:
             if self.guard and self.injected is None:
                 self.injected = exc
@@ -156,12 +161,12 @@ def run_job(
         live.forget_active(job_id)
         return f"skipped: already {rec.state}"
     if rec.cancel_requested or live.cancel_requested(job_id):
-        _finish(store, live, rec, "cancelled", error="cancelled before it started")
+        finish_job(store, live, rec, "cancelled", error="cancelled before it started")
         return "cancelled"
     token = live.acquire_run(job_id, owner, ttl=settings.heartbeat_ttl_s)
     if token is None:
         return f"skipped: running on {live.run_owner(job_id)}"
-    hb = _Heartbeat(live, job_id, token, settings.heartbeat_ttl_s)
+    hb = _Heartbeat(live, job_id, token, settings.heartbeat_ttl_s, inject=settings.hard_cancel)
     hb.start()
     try:
         return _run_leased(rec, settings=settings, store=store, live=live, owner=owner, hb=hb)
@@ -213,13 +218,13 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
                 cloud = read_points(src)
                 result = reconstruct(cloud, options, progress=progress)
         except JobCancelled:
-            _finish(store, live, rec, "cancelled", error="cancelled while running")
+            finish_job(store, live, rec, "cancelled", error="cancelled while running")
             return "cancelled"
         except LeaseLost:
             return "skipped: lease lost to another worker"
         except Exception as exc:
             log.exception("job %s failed", rec.id)
-            _finish(store, live, rec, "failed", error=f"{type(exc).__name__}: {exc}")
+            finish_job(store, live, rec, "failed", error=f"{type(exc).__name__}: {exc}")
             return "failed"
         live.set_progress(rec.id, "store", 1.0)
         t1 = time.perf_counter()
@@ -291,8 +296,26 @@ _CONTENT_TYPES = {
 }
 
 
-def _finish(store: JobStore, live, rec: JobRecord, state: str, *, error: str | None) -> None:
+def finish_job(
+    store: JobStore,
+    live,
+    rec: JobRecord,
+    state: str,
+    *,
+    error: str | None,
+    keep_terminal: bool = False,
+    clear_cancel: bool = True,
+) -> None:
+    """Record a terminal state and drop the job's live keys.
+
+    ``keep_terminal`` leaves a record that already ended untouched (tiled jobs,
+    whose tile tasks may race to finish one job); ``clear_cancel=False`` keeps a
+    cancel flag for tile tasks still queued, so they skip.
+    """
+
     def change(r: JobRecord):
+        if keep_terminal and r.state in TERMINAL:
+            return False
         r.state, r.error, r.finished_at = state, error, now_iso()
         if state == "cancelled":
             r.stage = "cancelled"
@@ -300,7 +323,8 @@ def _finish(store: JobStore, live, rec: JobRecord, state: str, *, error: str | N
 
     store.update(rec.tenant, rec.id, change)
     live.clear_progress(rec.id)
-    live.clear_cancel(rec.id)
+    if clear_cancel:
+        live.clear_cancel(rec.id)
     live.forget_active(rec.id)
 
 

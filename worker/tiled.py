@@ -32,6 +32,8 @@ import numpy as np
 from pipeline.tiling.run import PipelineTile, TileError, TileResult, reconstruct_tile
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 
+from .runner import finish_job
+
 log = logging.getLogger("geola.worker.tiled")
 
 TASK_TILE = "geola.tiled.tile"
@@ -61,22 +63,6 @@ def _update(store: Any, rec: Any, **fields: Any) -> Any:
         return r
 
     return store.update(rec.tenant, rec.id, change)
-
-
-def _finish(store: Any, live: Any, rec: Any, state: str, error: str | None) -> None:
-    from service.jobs import now_iso
-
-    def change(r):
-        if r.state in ("succeeded", "failed", "cancelled"):
-            return False
-        r.state, r.error, r.finished_at = state, error, now_iso()
-        if state == "cancelled":
-            r.stage = "cancelled"
-        return r
-
-    store.update(rec.tenant, rec.id, change)
-    live.clear_progress(rec.id)
-    live.forget_active(rec.id)
 
 
 def fan_out(
@@ -112,14 +98,30 @@ def fan_out(
         try:
             manifest = tile_scan(src, Path(tmp) / "tiles", voxel=voxel, resolution=resolution)
         except (ValueError, OSError) as exc:
-            _finish(store, live, rec, "failed", f"tiling failed: {type(exc).__name__}: {exc}")
+            finish_job(
+                store,
+                live,
+                rec,
+                "failed",
+                error=f"tiling failed: {type(exc).__name__}: {exc}",
+                keep_terminal=True,
+                clear_cancel=False,
+            )
             return "failed"
         for e in manifest.tiles:
             store.storage.put_file(prefix + e.file, manifest.directory / e.file)
         store.storage.put_file(prefix + MANIFEST, manifest.directory / MANIFEST)
     names = [e.name for e in manifest.tiles]
     if not names:
-        _finish(store, live, rec, "failed", "tiling found no finite points")
+        finish_job(
+            store,
+            live,
+            rec,
+            "failed",
+            error="tiling found no finite points",
+            keep_terminal=True,
+            clear_cancel=False,
+        )
         return "failed"
     done_key, total_key, merge_key = _keys(live, job_id)
     live.r.delete(done_key, merge_key)
@@ -162,7 +164,15 @@ def run_tile(
     if rec.state in ("succeeded", "failed", "cancelled"):
         return f"skipped: job {rec.state}"
     if rec.cancel_requested or live.cancel_requested(job_id):
-        _finish(store, live, rec, "cancelled", "cancelled while tiles were running")
+        finish_job(
+            store,
+            live,
+            rec,
+            "cancelled",
+            error="cancelled while tiles were running",
+            keep_terminal=True,
+            clear_cancel=False,
+        )
         return "cancelled"
     done_key, total_key, merge_key = _keys(live, job_id)
     if live.r.sismember(done_key, name):
@@ -177,7 +187,9 @@ def run_tile(
         try:
             res = reconstruct_tile(d, name, reconstructor=reconstructor, retries=retries)
         except TileError as exc:
-            _finish(store, live, rec, "failed", str(exc))
+            finish_job(
+                store, live, rec, "failed", error=str(exc), keep_terminal=True, clear_cancel=False
+            )
             return "failed"
         store.storage.put_file(prefix + res.path.name, res.path)
         store.storage.put_bytes(
