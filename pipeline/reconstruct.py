@@ -39,7 +39,7 @@ from .curvature import neighbourhood_variation
 from .fill import FILL_RULES, fill_grid, scatter_values
 from .io import PointCloud, PointCloudError, read_points
 from .meshio import save_mesh
-from .normalise import fit_unit_cube
+from .normalise import UnitCube, fit_unit_cube
 from .outliers import MODES as OUTLIER_MODES
 from .outliers import find_outliers
 from .patches import build_patches
@@ -327,6 +327,7 @@ def reconstruct(
     *,
     progress: ProgressCallback | None = None,
     gt: str | Path | None = None,
+    unit: UnitCube | None = None,
 ) -> ReconstructionResult:
     """Reconstruct a mesh from a point cloud.
 
@@ -341,6 +342,10 @@ def reconstruct(
         raise to abort the run: the exception propagates and nothing is written.
     gt : path, optional
         A GT mesh in the input's frame: adds ``metrics`` (EVAL.md) to the report.
+    unit : UnitCube, optional
+        A fixed normalisation instead of the one fitted to the points: a tile of
+        a large scan needs its grid to be exactly its lattice-aligned box so that
+        neighbouring tiles sample the same sites (``pipeline.tiling``).
 
     Returns
     -------
@@ -375,7 +380,8 @@ def reconstruct(
     prog("read", 1.0)
 
     t_patch = time.perf_counter()
-    unit = fit_unit_cube(pc.points)
+    fixed_unit = unit is not None
+    unit = unit if fixed_unit else fit_unit_cube(pc.points)
     pts = unit.forward(pc.points)
     n_outliers, outlier_stats = 0, {"mode": o.outliers}
     if o.outliers == "auto":  # stray points make blobs; the cube is refit without them
@@ -383,7 +389,8 @@ def reconstruct(
         found_out = find_outliers(pts)
         if found_out.n_dropped and found_out.keep.sum() >= MIN_POINTS:
             n_outliers = found_out.n_dropped
-            unit = fit_unit_cube(pc.points[found_out.keep])
+            if not fixed_unit:
+                unit = fit_unit_cube(pc.points[found_out.keep])
             pts = unit.forward(pc.points[found_out.keep])
         outlier_stats.update(found_out.summary(), seconds=time.perf_counter() - t)
     grid = Grid.for_resolution(o.resolution)

@@ -14,9 +14,8 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -60,19 +59,14 @@ class PipelineTile:
 
     The pipeline fits its unit cube to the cloud's bounding box; a tile needs
     its grid to be exactly the tile's lattice-aligned grid box instead, so that
-    neighbouring tiles sample the same sites and their seams weld. Until the
-    pipeline takes a fixed transform (a ``unit`` keyword of ``reconstruct``),
-    the call runs with ``pipeline.reconstruct.fit_unit_cube`` swapped for the
-    tile's cube; a tile process runs one reconstruction at a time, so the swap
-    is safe there. A tile with too few points or no surface yields an empty
-    mesh (no surface there), not a failure.
+    neighbouring tiles sample the same sites and their seams weld: the tile's
+    cube goes in as ``reconstruct(..., unit=...)``. A tile with too few points
+    or no surface yields an empty mesh (no surface there), not a failure.
     """
 
     options: Any = None  # pipeline.reconstruct.ReconstructOptions
 
     def __call__(self, points: np.ndarray, tile: Tile, plan: TilingPlan):
-        import inspect
-
         import pipeline.reconstruct as rec
         from pipeline.io import PointCloud, PointCloudError
 
@@ -89,11 +83,7 @@ class PipelineTile:
             n_duplicates=0,
         )
         try:
-            if "unit" in inspect.signature(rec.reconstruct).parameters:
-                res = rec.reconstruct(cloud, opts, unit=unit)
-            else:
-                with _fixed_unit_cube(rec, unit):
-                    res = rec.reconstruct(cloud, opts)
+            res = rec.reconstruct(cloud, opts, unit=unit)
         except (rec.ReconstructionError, PointCloudError) as exc:
             empty = {"empty": f"{type(exc).__name__}: {exc}"}
             return np.empty((0, 3)), np.empty((0, 3), np.int64), empty
@@ -109,16 +99,6 @@ def tile_unit_cube(tile: Tile, plan: TilingPlan) -> Any:
     extent = (plan.resolution - 2) * plan.voxel  # = tile grid edge
     scale = (1.0 + 2.0 * grid_margin_normalised(plan.resolution)) / extent
     return UnitCube(centre=np.full(3, extent / 2.0), scale=float(scale))
-
-
-@contextmanager
-def _fixed_unit_cube(module: Any, unit: Any) -> Iterator[None]:
-    original = module.fit_unit_cube
-    module.fit_unit_cube = lambda _points: unit
-    try:
-        yield
-    finally:
-        module.fit_unit_cube = original
 
 
 @dataclass
