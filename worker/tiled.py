@@ -65,6 +65,12 @@ def _update(store: Any, rec: Any, **fields: Any) -> Any:
     return store.update(rec.tenant, rec.id, change)
 
 
+def _finish_tiled(store: Any, live: Any, rec: Any, state: str, error: str) -> None:
+    """End a tiled job: tile tasks may race to end the same job, so a record that
+    already ended stays as it is, and the cancel flag stays for queued tiles."""
+    finish_job(store, live, rec, state, error=error, keep_terminal=True, clear_cancel=False)
+
+
 def fan_out(
     tenant: str,
     job_id: str,
@@ -98,30 +104,14 @@ def fan_out(
         try:
             manifest = tile_scan(src, Path(tmp) / "tiles", voxel=voxel, resolution=resolution)
         except (ValueError, OSError) as exc:
-            finish_job(
-                store,
-                live,
-                rec,
-                "failed",
-                error=f"tiling failed: {type(exc).__name__}: {exc}",
-                keep_terminal=True,
-                clear_cancel=False,
-            )
+            _finish_tiled(store, live, rec, "failed", f"tiling failed: {type(exc).__name__}: {exc}")
             return "failed"
         for e in manifest.tiles:
             store.storage.put_file(prefix + e.file, manifest.directory / e.file)
         store.storage.put_file(prefix + MANIFEST, manifest.directory / MANIFEST)
     names = [e.name for e in manifest.tiles]
     if not names:
-        finish_job(
-            store,
-            live,
-            rec,
-            "failed",
-            error="tiling found no finite points",
-            keep_terminal=True,
-            clear_cancel=False,
-        )
+        _finish_tiled(store, live, rec, "failed", "tiling found no finite points")
         return "failed"
     done_key, total_key, merge_key = _keys(live, job_id)
     live.r.delete(done_key, merge_key)
@@ -164,15 +154,7 @@ def run_tile(
     if rec.state in ("succeeded", "failed", "cancelled"):
         return f"skipped: job {rec.state}"
     if rec.cancel_requested or live.cancel_requested(job_id):
-        finish_job(
-            store,
-            live,
-            rec,
-            "cancelled",
-            error="cancelled while tiles were running",
-            keep_terminal=True,
-            clear_cancel=False,
-        )
+        _finish_tiled(store, live, rec, "cancelled", "cancelled while tiles were running")
         return "cancelled"
     done_key, total_key, merge_key = _keys(live, job_id)
     if live.r.sismember(done_key, name):
@@ -187,9 +169,7 @@ def run_tile(
         try:
             res = reconstruct_tile(d, name, reconstructor=reconstructor, retries=retries)
         except TileError as exc:
-            finish_job(
-                store, live, rec, "failed", error=str(exc), keep_terminal=True, clear_cancel=False
-            )
+            _finish_tiled(store, live, rec, "failed", str(exc))
             return "failed"
         store.storage.put_file(prefix + res.path.name, res.path)
         store.storage.put_bytes(
