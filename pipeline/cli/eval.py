@@ -39,6 +39,12 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
         help="start no new (variant, shape) block after this many minutes; the rest is "
         "listed as not run",
     )
+    p.add_argument(
+        "--peer-timeout",
+        type=float,
+        help="seconds each peer step (normals, surface) may run before its process is killed "
+        "and the run counted as failed (default 300)",
+    )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     p.add_argument(
         "--report-only",
@@ -85,6 +91,7 @@ def _run(args: argparse.Namespace) -> int:
         resolution=args.resolution,
         device=args.device,
         budget_s=None if args.budget_min is None else args.budget_min * 60,
+        peer_timeout_s=args.peer_timeout,
         scans=False if args.no_scans else None,
         command=_command_line(args, suite),
     )

@@ -55,7 +55,12 @@ def run_ours(
 
 
 def run_method(
-    method: str, points: np.ndarray, *, resolution: int = 256, device: str = "auto"
+    method: str,
+    points: np.ndarray,
+    *,
+    resolution: int = 256,
+    device: str = "auto",
+    peer_timeout_s: float | None = None,
 ) -> MethodRun:
     """Run one named method; any exception is caught and recorded as a failure.
 
@@ -66,8 +71,11 @@ def run_method(
         The input cloud (normalised GT frame).
     resolution : int
         Ours' grid resolution (the baseline's uniform grid too).
+    peer_timeout_s : float, optional
+        Limit per peer step (normals, surface), each run in a child process
+        (default :data:`pipeline.evaluation.peers.PEER_TIMEOUT_S`).
     """
-    from pipeline.evaluation.peers import PEERS
+    from pipeline.evaluation.peers import PEER_TIMEOUT_S, PEERS, run_peer
 
     t0 = time.perf_counter()
     try:
@@ -76,7 +84,7 @@ def run_method(
                 points, mode=method.removeprefix("ours_"), resolution=resolution, device=device
             )
         if method in PEERS:
-            r = PEERS[method](points)
+            r = run_peer(method, points, timeout_s=peer_timeout_s or PEER_TIMEOUT_S)
             return MethodRun(method, r.vertices, r.faces, r.timings, {}, r.info)
         raise ValueError(f"unknown method {method!r}; choose from ours_*, {', '.join(PEERS)}")
     except Exception as exc:  # a failure is a result: counted, never dropped

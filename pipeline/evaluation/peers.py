@@ -6,6 +6,7 @@ the functions, so the service never needs it.
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from dataclasses import dataclass, field
 
@@ -21,6 +22,17 @@ POISSON_DEPTH = 9
 POISSON_DENSITY_QUANTILE = 0.1
 #: Ball radii, as multiples of the mean nearest-neighbour spacing of the input.
 BPA_RADIUS_FACTORS = (1.0, 2.0, 4.0)
+#: Seconds a peer step (normal orientation, then the surface) may take before
+#: its process is killed and the run counted as failed. Open3D's orientation
+#: once ran 12 min on a clean CAD plate with no way to interrupt it in-process.
+PEER_TIMEOUT_S = 300.0
+#: Jitter (fraction of the bounding-box diagonal) applied, for the orientation
+#: only, to clouds Qhull rejects as cospherical (an exactly planar sheet).
+JOGGLE = 1e-6
+
+
+class PeerTimeout(RuntimeError):
+    """A peer step ran past its time limit and its process was killed."""
 
 
 @dataclass
@@ -39,32 +51,57 @@ def mean_spacing(points: np.ndarray) -> float:
     return float(d[:, 1].mean())
 
 
-_NORMALS_CACHE: dict = {}
+def estimate_normals(points: np.ndarray) -> tuple[np.ndarray, float, dict]:
+    """Normals by PCA over the 30 nearest neighbours, oriented consistently (Open3D MST).
 
+    Open3D builds the orientation graph from a Qhull Delaunay triangulation,
+    which rejects an exactly planar cloud ("cospherical"); such a cloud is
+    retried with the points jittered by :data:`JOGGLE` of the diagonal, for the
+    orientation only (what Qhull's own 'QJ' option does), and ``info`` says so.
 
-def _cloud_with_normals(points: np.ndarray):
-    """An Open3D cloud with estimated, consistently oriented normals, and the seconds it took.
-
-    Orientation (an MST over the k-NN graph) is the slow part and identical for
-    both peers, so the last result is kept (one entry) and both peers report
-    the seconds it took when it was computed.
+    Returns
+    -------
+    normals : (n, 3) float64
+    seconds : float
+    info : dict
     """
     import open3d as o3d
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    key = (pts.shape, hash(pts.tobytes()))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    if key in _NORMALS_CACHE:
-        normals, seconds = _NORMALS_CACHE[key]
-        pcd.normals = o3d.utility.Vector3dVector(normals)
-        return pcd, seconds
     t0 = time.perf_counter()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=NORMAL_KNN))
-    pcd.orient_normals_consistent_tangent_plane(NORMAL_KNN)
-    seconds = time.perf_counter() - t0
-    _NORMALS_CACHE.clear()
-    _NORMALS_CACHE[key] = (np.asarray(pcd.normals).copy(), seconds)
-    return pcd, seconds
+    info = {"normal_knn": NORMAL_KNN, "orientation_joggled": False}
+    try:
+        pcd.orient_normals_consistent_tangent_plane(NORMAL_KNN)
+    except RuntimeError as exc:
+        if "Qhull" not in str(exc):
+            raise
+        diag = float(np.linalg.norm(np.ptp(pts, axis=0)))
+        rng = np.random.default_rng(0)
+        jittered = o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(pts + rng.normal(scale=JOGGLE * diag, size=pts.shape))
+        )
+        jittered.normals = pcd.normals
+        jittered.orient_normals_consistent_tangent_plane(NORMAL_KNN)
+        pcd.normals = jittered.normals
+        info["orientation_joggled"] = True
+    return np.asarray(pcd.normals).copy(), time.perf_counter() - t0, info
+
+
+def _cloud(points: np.ndarray, normals: np.ndarray | None):
+    """An Open3D cloud with normals (estimated here when not given) and the normals' seconds."""
+    import open3d as o3d
+
+    if normals is None:
+        normals, seconds, info = estimate_normals(points)
+    else:
+        seconds, info = 0.0, {}
+    pcd = o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    )
+    pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, dtype=np.float64))
+    return pcd, seconds, info
 
 
 def poisson(
@@ -72,6 +109,7 @@ def poisson(
     *,
     depth: int = POISSON_DEPTH,
     density_quantile: float = POISSON_DENSITY_QUANTILE,
+    normals: np.ndarray | None = None,
 ) -> PeerResult:
     """Screened Poisson reconstruction (Open3D) from unoriented points.
 
@@ -86,6 +124,8 @@ def poisson(
         Octree depth.
     density_quantile : float
         Fraction of the lowest-density vertices removed (0 keeps all).
+    normals : (n, 3) float, optional
+        Oriented normals from :func:`estimate_normals` (estimated here if None).
 
     References
     ----------
@@ -94,7 +134,7 @@ def poisson(
     """
     import open3d as o3d
 
-    pcd, t_normals = _cloud_with_normals(points)
+    pcd, t_normals, n_info = _cloud(points, normals)
     t1 = time.perf_counter()
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
     dens = np.asarray(dens)
@@ -105,12 +145,15 @@ def poisson(
         np.asarray(mesh.vertices, dtype=np.float64),
         np.asarray(mesh.triangles, dtype=np.int64),
         {"normals": t_normals, "surface": t2 - t1, "total": t_normals + t2 - t1},
-        {"depth": depth, "density_quantile": density_quantile, "normal_knn": NORMAL_KNN},
+        {"depth": depth, "density_quantile": density_quantile, **n_info},
     )
 
 
 def ball_pivoting(
-    points: np.ndarray, *, radius_factors: tuple[float, ...] = BPA_RADIUS_FACTORS
+    points: np.ndarray,
+    *,
+    radius_factors: tuple[float, ...] = BPA_RADIUS_FACTORS,
+    normals: np.ndarray | None = None,
 ) -> PeerResult:
     """Ball-pivoting reconstruction (Open3D) with radii from the mean point spacing.
 
@@ -119,6 +162,8 @@ def ball_pivoting(
     points : (n, 3) float
     radius_factors : tuple of float
         Ball radii as multiples of :func:`mean_spacing`.
+    normals : (n, 3) float, optional
+        Oriented normals from :func:`estimate_normals` (estimated here if None).
 
     References
     ----------
@@ -127,7 +172,7 @@ def ball_pivoting(
     """
     import open3d as o3d
 
-    pcd, t_normals = _cloud_with_normals(points)
+    pcd, t_normals, n_info = _cloud(points, normals)
     t0 = time.perf_counter()
     spacing = mean_spacing(np.asarray(pcd.points))
     radii = [f * spacing for f in radius_factors]
@@ -139,9 +184,86 @@ def ball_pivoting(
         np.asarray(mesh.vertices, dtype=np.float64),
         np.asarray(mesh.triangles, dtype=np.int64),
         {"normals": t_normals, "surface": t2 - t0, "total": t_normals + t2 - t0},
-        {"radii": radii, "spacing": spacing, "normal_knn": NORMAL_KNN},
+        {"radii": radii, "spacing": spacing, **n_info},
     )
 
 
 #: Peer methods by the name used in the tables.
 PEERS = {"poisson": poisson, "bpa": ball_pivoting}
+
+#: The last cloud's normals (or why they failed), shared by both peers: the
+#: orientation is the slow step and identical for them. One entry.
+_NORMALS_CACHE: dict = {}
+
+
+def run_peer(name: str, points: np.ndarray, *, timeout_s: float = PEER_TIMEOUT_S) -> PeerResult:
+    """Run a peer in child processes that are killed after ``timeout_s`` each.
+
+    Two steps, each in its own process: the normals (cached here for the next
+    peer on the same cloud, failures included, so a stalled orientation costs
+    its time limit once) and the surface. Open3D's C++ loops cannot be
+    interrupted from Python, so a process is the only way to bound them.
+
+    Raises
+    ------
+    PeerTimeout
+        A step ran past ``timeout_s``.
+    RuntimeError
+        The step raised (message and traceback of the child) or its process died.
+    """
+    if name not in PEERS:
+        raise ValueError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    key = (pts.shape, hash(pts.tobytes()))
+    if key not in _NORMALS_CACHE:
+        _NORMALS_CACHE.clear()
+        try:
+            _NORMALS_CACHE[key] = _in_child("estimate_normals", (pts,), {}, timeout_s, "normals")
+        except RuntimeError as exc:
+            _NORMALS_CACHE[key] = exc
+    cached = _NORMALS_CACHE[key]
+    if isinstance(cached, Exception):
+        raise type(cached)(f"{name}: {cached}")
+    normals, seconds, info = cached
+    result = _in_child(PEERS[name].__name__, (pts,), {"normals": normals}, timeout_s, name)
+    result.timings["normals"] = seconds
+    result.timings["total"] = result.timings.get("total", 0.0) + seconds
+    result.info.update(info)
+    return result
+
+
+def _in_child(func: str, args: tuple, kwargs: dict, timeout_s: float, what: str):
+    """``func(*args, **kwargs)`` of this module in a spawned process, with a time limit."""
+    ctx = multiprocessing.get_context("spawn")
+    receive, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_main, args=(func, args, kwargs, send), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        if not receive.poll(timeout_s):
+            raise PeerTimeout(f"{what} did not finish in {timeout_s:.0f} s (process killed)")
+        try:
+            status, payload = receive.recv()
+        except EOFError:
+            proc.join(5)
+            raise RuntimeError(f"{what}: process died (exit code {proc.exitcode})") from None
+        proc.join(10)
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
+        receive.close()
+    if status == "error":
+        raise RuntimeError(payload)
+    return payload
+
+
+def _child_main(func: str, args: tuple, kwargs: dict, send) -> None:
+    import traceback
+
+    try:
+        send.send(("ok", globals()[func](*args, **kwargs)))
+    except Exception as exc:  # sent to the parent, which records it as the peer's failure
+        send.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}"))
+    finally:
+        send.close()

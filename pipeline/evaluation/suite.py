@@ -56,6 +56,7 @@ class SuiteConfig:
     scans: bool = True
     preview_variant: str | None = "noisy"
     budget_s: float | None = None
+    peer_timeout_s: float | None = None
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -201,7 +202,13 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
             points = sample_input(gt, variant)
             panels = [("GT", gt.vertices, gt.faces), (f"input ({variant})", points, None)]
             for method in cfg.methods:
-                run = run_method(method, points, resolution=cfg.resolution, device=cfg.device)
+                run = run_method(
+                    method,
+                    points,
+                    resolution=cfg.resolution,
+                    device=cfg.device,
+                    peer_timeout_s=cfg.peer_timeout_s,
+                )
                 metrics = mesh_metrics(_mesh(run), gt)
                 rec = _record(shape, variant, run, metrics)
                 records.append(rec)
