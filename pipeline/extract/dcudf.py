@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +29,15 @@ from pipeline.extract.topology import (
 )
 
 DEFAULT_ISO = 1.2  # grid spacings; below about 0.9 the cover breaks into tunnels
+#: Levels tried in turn when no iso is given: a noisy learned field (noise of
+#: half a grid spacing, e.g. a 256 grid on LiDAR-grade noise) rises above 1.2 h
+#: in patches along the surface, the cover's two layers then join through the
+#: gaps, and the cut keeps almost nothing (fandisk, EVAL `noisy`, 256: 0.1 % of
+#: the cover's faces kept at 1.2 h, 48 % at 1.6 h).
+AUTO_ISOS = (DEFAULT_ISO, 1.6, 2.0)
+#: A cut that keeps less than this fraction of the cover's faces has failed (a
+#: healthy cut keeps one of two layers, 40-52 % measured); the next level is tried.
+MIN_KEPT_FRACTION = 0.2
 
 
 @dataclass
@@ -77,8 +87,10 @@ def extract_mesh(
     bounds : (2, 3) float
         Min and max corner; the box must be a cube (equal spacing on all axes).
     iso : float, optional
-        Level of the double cover in grid spacings (default 1.2); raise it for
-        noisy learned fields whose cover breaks into pieces.
+        Level of the double cover in grid spacings. By default the levels of
+        :data:`AUTO_ISOS` are tried in turn until the cut keeps at least
+        :data:`MIN_KEPT_FRACTION` of the cover (``info["iso_tried"]`` lists
+        them); a given value is used alone.
     cut : bool
         Cut the double cover to one layer (default). ``False`` returns the shrunk
         double cover (two coincident layers), as DCUDF does without its cut.
@@ -111,21 +123,71 @@ def extract_mesh(
         Nothing lies below the iso-value (no surface in the grid).
     """
     vol, lo, h = _check_grid(udf, bounds)
-    iso = DEFAULT_ISO if iso is None else float(iso)
-    if not np.isfinite(iso) or not 0.3 <= iso <= 8.0:
+    levels = AUTO_ISOS if iso is None else (float(iso),)
+    if not all(np.isfinite(v) and 0.3 <= v <= 8.0 for v in levels):
         raise ValueError(f"iso must be between 0.3 and 8 grid spacings, got {iso}")
     if not 0.0 <= min_component < 1.0:
         raise ValueError(f"min_component must be in [0, 1), got {min_component}")
     dev = resolve_device(device)
     schedule = schedule or ShrinkSchedule()
+    report = _Progress(progress)
+    tried: list[dict] = []
     timings: dict[str, float] = {}
     cpu: dict[str, float] = {}  # process CPU seconds per step: a check on noisy wall times
-    report = _Progress(progress)
+    for i, level in enumerate(levels):
+        if i + 1 < len(levels) and not np.any(vol < level * h):
+            tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
+            continue
+        x, faces, step_s, step_cpu, info = _cover_shrink_cut(
+            vol,
+            level,
+            h,
+            lo,
+            dev,
+            schedule,
+            field,
+            cut,
+            cut_settings,
+            report,  # monotone: a retry holds at the fraction the first attempt reached
+        )
+        for k, v in step_s.items():  # a retry's time is part of the stage's time
+            timings[k] = timings.get(k, 0.0) + v
+        for k, v in step_cpu.items():
+            cpu[k] = cpu.get(k, 0.0) + v
+        kept = len(faces) / max(info["cover_faces"], 1)
+        tried.append({"iso": level, "kept_fraction": round(kept, 4)})
+        if not cut or kept >= MIN_KEPT_FRACTION:
+            break
+    info["iso_tried"] = tried
     c0 = time.process_time()
-
     t0 = time.perf_counter()
-    vol = cap_far_values(vol / np.float32(h), cap=iso + 3.0, inplace=True)
-    verts, faces = double_cover(vol, iso)
+    x, faces = _cleanup(x, faces, min_component=min_component)
+    timings["cleanup"] = time.perf_counter() - t0
+    cpu["cleanup"] = time.process_time() - c0
+    info.update(vertices=len(x), faces=len(faces), cpu_seconds=cpu)
+    report(1.0)
+    return ExtractResult(vertices=lo + x * h, faces=faces, timings=timings, info=info)
+
+
+def _cover_shrink_cut(
+    vol: np.ndarray,
+    iso: float,
+    h: float,
+    lo: np.ndarray,
+    dev: Any,
+    schedule: ShrinkSchedule,
+    field: Callable | None,
+    cut: bool,
+    cut_settings: CutSettings | None,
+    report: Callable[[float], None],
+) -> tuple[np.ndarray, np.ndarray, dict[str, float], dict[str, float], dict]:
+    """One extraction attempt at ``iso``: cover, shrink, cut; ``faces`` index ``x``."""
+    timings: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    v = cap_far_values(vol / np.float32(h), cap=iso + 3.0, inplace=True)
+    verts, faces = double_cover(v, iso)
     timings["cover"] = time.perf_counter() - t0
     cpu["cover"], c0 = time.process_time() - c0, time.process_time()
     report(0.05)
@@ -133,8 +195,8 @@ def extract_mesh(
     t0 = time.perf_counter()
     if field is None:
         lo_i = np.maximum(np.floor(verts.min(0)).astype(int) - 3, 0)
-        hi_i = np.minimum(np.ceil(verts.max(0)).astype(int) + 4, np.array(vol.shape))
-        block = vol[lo_i[0] : hi_i[0], lo_i[1] : hi_i[1], lo_i[2] : hi_i[2]]
+        hi_i = np.minimum(np.ceil(verts.max(0)).astype(int) + 4, np.array(v.shape))
+        block = v[lo_i[0] : hi_i[0], lo_i[1] : hi_i[1], lo_i[2] : hi_i[2]]
         fld = GridField(block, lo_i, device=dev, kind=schedule.interpolation)
     else:
         fld = CallableField(field, lo=lo, h=h, device=dev)
@@ -147,7 +209,7 @@ def extract_mesh(
     t0 = time.perf_counter()
     info: dict = {
         "iso": iso,
-        "grid": int(vol.shape[0]),
+        "grid": int(v.shape[0]),
         "h": h,
         "device": str(dev),
         "cover_vertices": len(verts),
@@ -163,30 +225,27 @@ def extract_mesh(
             sausages=rep.sausages,
             shell_pairs=rep.shell_pairs,
             unpaired=rep.unpaired,
-            cut_imbalance=[round(v, 4) for v in rep.imbalance],
+            cut_imbalance=[round(v_, 4) for v_ in rep.imbalance],
             cut_retries=rep.retries,
             restored_faces=rep.restored,
         )
     timings["cut"] = time.perf_counter() - t0
-    cpu["cut"], c0 = time.process_time() - c0, time.process_time()
+    cpu["cut"] = time.process_time() - c0
     report(0.95)
-
-    t0 = time.perf_counter()
-    x, faces = _cleanup(x, faces, min_component=min_component)
-    timings["cleanup"] = time.perf_counter() - t0
-    cpu["cleanup"] = time.process_time() - c0
-    info.update(vertices=len(x), faces=len(faces), cpu_seconds=cpu)
-    report(1.0)
-    return ExtractResult(vertices=lo + x * h, faces=faces, timings=timings, info=info)
+    return x, faces, timings, cpu, info
 
 
 class _Progress:
+    """Clamped to [0, 1] and never lower than before (a retry restarts its steps)."""
+
     def __init__(self, fn: Callable[[float], None] | None):
         self.fn = fn
+        self.last = 0.0
 
     def __call__(self, f: float) -> None:
+        self.last = max(self.last, float(min(max(f, 0.0), 1.0)))
         if self.fn is not None:
-            self.fn(float(min(max(f, 0.0), 1.0)))
+            self.fn(self.last)
 
 
 def _check_grid(udf: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

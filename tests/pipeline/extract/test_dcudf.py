@@ -153,6 +153,40 @@ def test_field_callable_replaces_the_grid() -> None:
     assert euler_characteristic(res.faces) == 2
 
 
+def test_patchy_floor_retries_a_higher_level() -> None:
+    """A learned field on noisy input rises above 1.2 h in patches along the surface:
+    the layers of the 1.2 h cover join through the gaps and the cut keeps almost
+    nothing; the default tries higher levels until a cut keeps one layer."""
+    n = 64
+    h = 1.0 / (n - 1)
+    axes = [np.linspace(-0.5, 0.5, n)] * 3
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    k = 2 * np.pi / 0.15
+    patches = np.sin(k * p[..., 0]) * np.sin(k * p[..., 1]) * np.sin(k * p[..., 2]) > 0.2
+    udf = (S.grid(S.sphere(0.3), n) + 1.5 * h * patches).astype(np.float32)
+    fixed = extract_mesh(udf, S.BOUNDS, device="cpu", iso=1.2)
+    assert len(fixed.faces) < 0.1 * fixed.info["cover_faces"]  # the failure retried below
+    res = extract_mesh(udf, S.BOUNDS, device="cpu")
+    tried = res.info["iso_tried"]
+    assert tried[0] == {"iso": 1.2, "kept_fraction": pytest.approx(0.0, abs=0.1)}
+    assert len(tried) > 1 and tried[-1]["kept_fraction"] > 0.4
+    assert res.info["iso"] == tried[-1]["iso"]
+    d = np.abs(np.linalg.norm(res.vertices, axis=1) - 0.3) / h
+    assert d.mean() < 0.5
+    assert euler_characteristic(res.faces) == 2
+
+
+def test_nothing_below_the_first_level_tries_the_next() -> None:
+    n = 48
+    h = 1.0 / (n - 1)
+    udf = S.grid(S.sphere(0.3), n) + 1.3 * h  # a field that never comes below 1.3 h
+    res = extract_mesh(udf, S.BOUNDS, device="cpu")
+    assert res.info["iso_tried"][0] == {"iso": 1.2, "kept_fraction": 0.0}
+    assert res.info["iso"] == 1.6 and len(res.faces) > 1000
+    with pytest.raises(RuntimeError, match="below the iso-value"):
+        extract_mesh(udf, S.BOUNDS, device="cpu", iso=1.2)
+
+
 def test_progress_is_monotone_and_can_abort() -> None:
     n = 32
     udf = S.grid(S.sphere(0.3), n)
