@@ -3,9 +3,13 @@
 Each query's patch is its points within r (at least ``min_points`` nearest, so a
 shrunk radius never leaves a query without support), resampled to exactly K:
 
-* more than K: a uniform **random** subset of K (seeded). Farthest-point sampling
+* more than K: a uniform **random** subset of K. Farthest-point sampling
   spreads points more evenly but costs a K-step loop per query; the network
-  normalises each patch anyway, and random keeps patch time linear.
+  normalises each patch anyway, and random keeps patch time linear. With
+  ``site_keys`` the subset is a hash of the query's site and the point's rank in
+  its sorted list, not of the run's random stream: two tiles of a large scan
+  that evaluate the same site from the same points then build the same patch
+  and agree on its UDF, which is what lets their seams weld.
 * fewer than K where sigma is low: padded with copies of the patch centroid (LoSF's
   inference rule); on a flat patch the centroid lies on the surface.
 * fewer than K where sigma is high: the existing points are duplicated cyclically;
@@ -19,11 +23,35 @@ import numpy as np
 
 from .queries import Neighbours
 
-__all__ = ["build_patches", "resample_columns"]
+__all__ = ["build_patches", "hashed_uniform", "resample_columns"]
+
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def hashed_uniform(keys: np.ndarray, n: int) -> np.ndarray:
+    """(m, n) uniforms in [0, 1) that depend only on each row's key and the column
+    (splitmix64 finaliser): a random stream that is the same in every run and
+    every tile for the same site."""
+    x = np.asarray(keys, dtype=np.uint64)[:, None] * _GOLDEN + (
+        np.arange(1, n + 1, dtype=np.uint64)[None, :] * _MIX2
+    )
+    with np.errstate(over="ignore"):
+        x ^= x >> np.uint64(30)
+        x *= _MIX1
+        x ^= x >> np.uint64(27)
+        x *= _MIX2
+        x ^= x >> np.uint64(31)
+    return (x >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
 def resample_columns(
-    counts: np.ndarray, *, k: int, duplicate: np.ndarray, rng: np.random.Generator
+    counts: np.ndarray,
+    *,
+    k: int,
+    duplicate: np.ndarray,
+    rng: np.random.Generator,
+    keys: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which neighbour of each list fills each of the K patch slots.
 
@@ -36,7 +64,9 @@ def resample_columns(
     duplicate : (m,) bool
         Pad by duplicating points (True) or with the centroid (False).
     rng : numpy Generator
-        For the random subset of lists longer than K.
+        For the random subset of lists longer than K (when ``keys`` is None).
+    keys : (m,) int, optional
+        A stable identity per list: the subset is :func:`hashed_uniform` of it.
 
     Returns
     -------
@@ -57,9 +87,9 @@ def resample_columns(
     big = np.flatnonzero(counts > k)
     if len(big):
         g = int(counts[big].max())
-        keys = rng.random((len(big), g))
-        keys[np.arange(g)[None, :] >= counts[big, None]] = 2.0  # outside the patch
-        pick = np.sort(np.argpartition(keys, k - 1, axis=1)[:, :k], axis=1)
+        u = rng.random((len(big), g)) if keys is None else hashed_uniform(keys[big], g)
+        u[np.arange(g)[None, :] >= counts[big, None]] = 2.0  # outside the patch
+        pick = np.sort(np.argpartition(u, k - 1, axis=1)[:, :k], axis=1)
         cols[big] = pick
         centroid[big] = False
     return cols, centroid if m else np.zeros((0, k), bool)
@@ -74,6 +104,7 @@ def build_patches(
     duplicate: np.ndarray | bool = False,
     min_points: int = 6,
     rng: np.random.Generator | None = None,
+    site_keys: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """K-point patches of queries from their sorted neighbour lists.
 
@@ -93,6 +124,9 @@ def build_patches(
         even beyond its radius.
     rng : numpy Generator, optional
         Default ``np.random.default_rng(0)`` (deterministic).
+    site_keys : (m,) int, optional
+        A stable identity of each query's site (see :func:`resample_columns`);
+        replaces ``rng``.
 
     Returns
     -------
@@ -128,7 +162,8 @@ def build_patches(
     ids = np.where(cen, n_pts + np.arange(nr, dtype=np.int32)[:, None], index)
     special = np.flatnonzero(d | (c > k))
     if len(special):
-        cols, scen = resample_columns(c[special], k=k, duplicate=d[special], rng=rng)
+        sk = None if site_keys is None else np.asarray(site_keys)[rows[special]]
+        cols, scen = resample_columns(c[special], k=k, duplicate=d[special], rng=rng, keys=sk)
         lists = neighbours.index[rows[special], :g]
         ids[special] = np.take_along_axis(lists, cols, axis=1)
         cen[special] = scen

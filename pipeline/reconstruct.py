@@ -50,13 +50,14 @@ from .queries import (
     near_surface_neighbours,
     refinement_sites,
 )
-from .radius import fit_schedule
+from .radius import RadiusSchedule, fit_schedule
 
 __all__ = [
     "ProgressCallback",
     "ReconstructOptions",
     "ReconstructionResult",
     "ReconstructionError",
+    "coarse_sigma",
     "reconstruct",
     "save_mesh",
     "MODES",
@@ -121,6 +122,10 @@ class ReconstructOptions:
         Rule filling the unevaluated fine sites (:mod:`pipeline.fill`): the
         kink-aware estimate near the zero set (default: it closes most of the gap
         to the baseline, docs/adaptive.md) or the paper's means.
+    sigma_percentiles : (p10, p40, p60, p90), optional
+        Fixed percentiles of the radius schedule instead of this cloud's own: the
+        tiles of one scan share the scan's (:mod:`pipeline.tiling.schedule`), so a
+        site in two tiles' overlap gets the same radius in both.
     """
 
     mode: str = "adaptive"
@@ -140,6 +145,7 @@ class ReconstructOptions:
     seed: int = 0
     outliers: str = "auto"
     fill: str = "kink"
+    sigma_percentiles: tuple[float, float, float, float] | None = None
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad option."""
@@ -164,6 +170,13 @@ class ReconstructOptions:
             )
         if self.iso is not None and not self.iso > 0:
             raise ValueError(f"iso must be > 0 or None, got {self.iso}")
+        if self.sigma_percentiles is not None:
+            p = tuple(float(v) for v in self.sigma_percentiles)
+            if len(p) != 4 or not 0 <= p[0] <= p[1] <= p[2] <= p[3] <= 1 / 3:
+                raise ValueError(
+                    "sigma_percentiles must be 4 ascending values in [0, 1/3], "
+                    f"got {self.sigma_percentiles}"
+                )
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -236,11 +249,31 @@ class _Queries:
     total: int | None = None  # queries to evaluate, when known up front
 
 
-def _adaptive_queries(
+def _site_keys(
+    grid: Grid, unit: UnitCube, offset: np.ndarray, sites: np.ndarray, seed: int
+) -> np.ndarray:
+    """A stable integer identity of each site: its position on the world lattice
+    of spacing h (input frame, offset included), mixed with the seed. Tiles of a
+    large scan share that lattice, so the same site gets the same patch subset in
+    every tile that evaluates it (:func:`pipeline.patches.build_patches`)."""
+    h_world = grid.h / unit.scale
+    w = np.rint(unit.inverse(grid.xyz(sites), offset=offset) / h_world).astype(np.int64)
+    u = w.astype(np.uint64)
+    with np.errstate(over="ignore"):
+        return (
+            u[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+            ^ u[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+            ^ u[:, 2] * np.uint64(0x165667B19E3779F9)
+            ^ np.uint64(seed) * np.uint64(0x27D4EB2F165667C5)
+        )
+
+
+def _coarse_sigma(
     pts: np.ndarray, tree: cKDTree, grid: Grid, o: ReconstructOptions
-) -> _Queries:
+) -> tuple[np.ndarray, Neighbours, np.ndarray, dict[str, float]]:
+    """Near-surface coarse sites, their neighbour lists (gathered to the largest
+    radius) and their surface variation sigma."""
     r0 = o.r0 * 256.0 / o.resolution
-    r_max = r0 * max(o.s_max, 1.0)
     t = time.perf_counter()
     found = list(
         near_surface_neighbours(
@@ -249,7 +282,7 @@ def _adaptive_queries(
             grid,
             step=2,
             radius=r0,
-            gather_radius=r_max,
+            gather_radius=r0 * max(o.s_max, 1.0),
             k=o.gather_k,
             min_neighbours=o.min_neighbours,
         )
@@ -265,9 +298,31 @@ def _adaptive_queries(
     t_select = time.perf_counter() - t
     t = time.perf_counter()
     sigma = neighbourhood_variation(pts, nb, radius=r0)
-    t_curv = time.perf_counter() - t
+    return coarse, nb, sigma, {"select_gather": t_select, "curvature": time.perf_counter() - t}
+
+
+def coarse_sigma(points: np.ndarray, options: ReconstructOptions) -> np.ndarray:
+    """Sigma of the coarse queries of a cloud already in the unit cube (the
+    numbers whose percentiles set the radius schedule); empty when no query has
+    enough points."""
+    grid = Grid.for_resolution(options.resolution)
+    try:
+        return _coarse_sigma(points, cKDTree(points), grid, options)[2]
+    except ReconstructionError:
+        return np.zeros(0)
+
+
+def _adaptive_queries(
+    pts: np.ndarray, tree: cKDTree, grid: Grid, o: ReconstructOptions
+) -> _Queries:
+    r0 = o.r0 * 256.0 / o.resolution
+    coarse, nb, sigma, seconds = _coarse_sigma(pts, tree, grid, o)
     t = time.perf_counter()
-    sched = fit_schedule(sigma, s_max=o.s_max, s_min=o.s_min, alpha=o.alpha, beta=o.beta)
+    knobs = {"s_max": o.s_max, "s_min": o.s_min, "alpha": o.alpha, "beta": o.beta}
+    if o.sigma_percentiles is None:
+        sched = fit_schedule(sigma, **knobs)
+    else:
+        sched = RadiusSchedule(*(float(v) for v in o.sigma_percentiles), **knobs)
     radius = r0 * sched.scale(sigma)
     duplicate = sigma > sched.p60
     thr = np.inf if o.refine_threshold is None else o.refine_threshold
@@ -298,7 +353,7 @@ def _adaptive_queries(
         "sigma_percentiles": sched.as_dict(),
         "neighbour_lists_truncated": int(nb.truncated.sum()),
     }
-    seconds = {"select_gather": t_select, "curvature": t_curv, "radius_refine": t_refine}
+    seconds["radius_refine"] = t_refine
     return _Queries(chunks, stages, seconds, total=n_coarse + len(children))
 
 
@@ -404,7 +459,6 @@ def reconstruct(
     predictor = _load_predictor(o.weights, o.device)
     q.seconds["load_model"] = time.perf_counter() - t  # cached after the first call
     k = int(predictor.k)
-    rng = np.random.default_rng(o.seed)
 
     def _frac(done: float) -> float:
         # baseline streams its queries: the total is unknown, so approach 1 smoothly
@@ -423,7 +477,13 @@ def reconstruct(
             break
         sites, nb, radius, duplicate = item
         patches, counts = build_patches(
-            pts, nb, radius, k=k, duplicate=duplicate, rng=rng, min_points=o.min_neighbours + 1
+            pts,
+            nb,
+            radius,
+            k=k,
+            duplicate=duplicate,
+            min_points=o.min_neighbours + 1,
+            site_keys=_site_keys(grid, unit, pc.offset, sites, o.seed),
         )
         ok = counts > 0
         if not ok.all():  # sites with no point in reach are left to the fill

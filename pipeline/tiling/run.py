@@ -25,6 +25,7 @@ import numpy as np
 
 from pipeline.tiling.merge import MergedMesh, TileMesh, merge_tiles
 from pipeline.tiling.plan import Tile, TilingPlan, grid_margin_normalised
+from pipeline.tiling.schedule import scan_sigma_percentiles
 from pipeline.tiling.tiler import TileManifest, tile_scan
 
 ProgressCallback = Callable[[str, float], None]  # (stage, overall fraction 0..1)
@@ -65,6 +66,8 @@ class PipelineTile:
     """
 
     options: Any = None  # pipeline.reconstruct.ReconstructOptions
+    #: The scan's radius-schedule percentiles (manifest), shared by all tiles.
+    sigma_percentiles: list[float] | None = None
 
     def __call__(self, points: np.ndarray, tile: Tile, plan: TilingPlan):
         import pipeline.reconstruct as rec
@@ -72,6 +75,8 @@ class PipelineTile:
 
         base = self.options if self.options is not None else rec.ReconstructOptions()
         opts = dataclasses.replace(base, resolution=plan.resolution)
+        if self.sigma_percentiles is not None:
+            opts = dataclasses.replace(opts, sigma_percentiles=tuple(self.sigma_percentiles))
         unit = tile_unit_cube(tile, plan)
         cloud = PointCloud(
             points=np.asarray(points, dtype=np.float64) - tile.grid[0],
@@ -155,6 +160,8 @@ def reconstruct_tile(
     entry = manifest.entry(name)
     tile = manifest.plan.tile(entry.index)
     recon = reconstructor if reconstructor is not None else PipelineTile()
+    if isinstance(recon, PipelineTile) and recon.sigma_percentiles is None:
+        recon = dataclasses.replace(recon, sigma_percentiles=manifest.sigma_percentiles)
     out = Path(out_dir) if out_dir is not None else Path(tiles_dir)
     out.mkdir(parents=True, exist_ok=True)
     points = manifest.points(entry)
@@ -285,8 +292,13 @@ def reconstruct_tiled(
             chunk_size=chunk_size,
             progress=lambda f: report_progress("tile", 0.1 * f),
         )
-        t_tile = time.perf_counter()
         recon = reconstructor if reconstructor is not None else PipelineTile(options)
+        if isinstance(recon, PipelineTile):
+            t_sched = time.perf_counter()
+            manifest.sigma_percentiles = scan_sigma_percentiles(manifest, options)
+            manifest.timings["schedule"] = time.perf_counter() - t_sched
+            manifest.save()
+        t_tile = time.perf_counter()
         names = [e.name for e in manifest.tiles]
         results = _run_tiles(
             manifest,

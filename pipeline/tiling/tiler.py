@@ -63,6 +63,8 @@ class TileManifest:
     tiles: list[TileEntry]
     timings: dict[str, float] = field(default_factory=dict)
     streamed: bool = True
+    #: The scan-wide radius schedule every tile uses (pipeline.tiling.schedule).
+    sigma_percentiles: list[float] | None = None
 
     def points(self, entry: TileEntry | str, *, mmap: bool = False) -> np.ndarray:
         """(n, 3) float64 points of one tile, relative to ``plan.offset``."""
@@ -86,6 +88,7 @@ class TileManifest:
             "plan": self.plan.to_json(),
             "timings": self.timings,
             "tiles": [e.to_json() for e in self.tiles],
+            "sigma_percentiles": self.sigma_percentiles,
         }
 
     def save(self) -> Path:
@@ -112,6 +115,7 @@ class TileManifest:
             ],
             timings=dict(data.get("timings", {})),
             streamed=bool(data.get("streamed", True)),
+            sigma_percentiles=data.get("sigma_percentiles"),
         )
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.patches import build_patches, resample_columns
+from pipeline.patches import build_patches, hashed_uniform, resample_columns
 from pipeline.queries import gather_neighbours
 
 
@@ -69,3 +69,28 @@ def test_columns_rule():
     np.testing.assert_array_equal(cen[0], [0, 0, 0, 1, 1, 1])
     np.testing.assert_array_equal(cen[2], [0, 0, 0, 0, 0, 1])
     assert not cen[1].any()
+
+
+def test_site_keys_fix_the_subset_whatever_the_batch():
+    """Two tiles see a site among different other queries and with the points at
+    other indices: with the same site key and the same points they build the
+    same patch."""
+    pts, q, nb = _setup(20000)
+    keys = np.array([11, 12], dtype=np.uint64)
+    a, ca = build_patches(pts, nb, 0.1, k=128, site_keys=keys)
+    assert (ca > 128).all()
+    # the other tile: points shuffled, the site alone in its batch
+    perm = np.random.default_rng(5).permutation(len(pts))
+    nb2 = gather_neighbours(cKDTree(pts[perm]), q[1:], radius=0.1, k=512)
+    b, _ = build_patches(pts[perm], nb2, 0.1, k=128, site_keys=keys[1:])
+    np.testing.assert_array_equal(a[1], b[0])
+    c, _ = build_patches(pts, nb, 0.1, k=128, site_keys=np.array([11, 99], dtype=np.uint64))
+    np.testing.assert_array_equal(a[0], c[0])
+    assert not np.array_equal(a[1], c[1])  # another key, another subset
+
+
+def test_hashed_uniform_is_uniform():
+    u = hashed_uniform(np.arange(2000, dtype=np.uint64), 64)
+    assert u.min() >= 0 and u.max() < 1
+    assert abs(u.mean() - 0.5) < 0.01 and abs(u.var() - 1 / 12) < 0.002
+    assert abs(np.corrcoef(u[:, 0], u[:, 1])[0, 1]) < 0.06

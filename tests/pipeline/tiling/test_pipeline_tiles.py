@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from pipeline.io import PointCloud
 from pipeline.reconstruct import ReconstructOptions, reconstruct
 from pipeline.tiling.cli import add_tiling_arguments, run_tiled
-from tests.pipeline.tiling.surfaces import tilted_plane
+from tests.pipeline.tiling.surfaces import cylinder, tilted_plane
 
 VOXEL = 0.02
 RES = 96
@@ -73,5 +73,37 @@ def test_tiled_pipeline_matches_untiled(tmp_path):
     # seam vertices on this network; see docs/tiling.md), no double wall
     m = report["merge"]
     assert m["snapped_vertices"] > 50
-    assert m["seam_boundary_edges"] <= 0.25 * m["snapped_vertices"]
+    assert m["seam_boundary_edges"] <= 0.1 * m["snapped_vertices"]
     assert a.area == pytest.approx(b.area, rel=0.08)
+    # one radius schedule for the scan, not one per tile
+    schedules = [t["report"]["stages"]["sigma_percentiles"] for t in report["tiles"]]
+    assert all(s == schedules[0] for s in schedules)
+
+
+def _run_tiled(tmp_path, pts, name):
+    np.save(tmp_path / f"{name}.npy", pts)
+    p = argparse.ArgumentParser()
+    p.add_argument("input")
+    p.add_argument("-o", "--output")
+    add_tiling_arguments(p)
+    args = p.parse_args(
+        [str(tmp_path / f"{name}.npy"), "-o", str(tmp_path / f"{name}.ply"), "--voxel", str(VOXEL)]
+    )
+    assert run_tiled(args, ReconstructOptions(resolution=RES, device="cpu")) == 0
+    return json.loads((tmp_path / f"{name}.json").read_text())
+
+
+@pytest.mark.slow
+def test_noisy_tube_tiles_agree_on_their_seams(tmp_path):
+    """A noisy open tube across three tiles: the tiles evaluate the shared sites
+    with the same radius and the same patch, so their seam vertices coincide
+    before any snapping (measured 697 of 697; 270 of 656 with per-tile
+    schedules and per-run random subsets) and no seam edge stays open."""
+    pts, _ = cylinder(120_000, seed=0)
+    pts = pts + np.random.default_rng(1).normal(0.0, 0.2 * VOXEL, pts.shape)  # 4 mm
+    report = _run_tiled(tmp_path, pts, "tube")
+    assert report["counts"]["tiles"] == 3
+    m = report["merge"]
+    assert m["snapped_vertices"] > 300
+    assert m["coincident_vertices"] >= 0.9 * m["snapped_vertices"]
+    assert m["seam_boundary_edges"] == 0

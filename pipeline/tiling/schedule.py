@@ -1,0 +1,60 @@
+"""One radius schedule for every tile of a scan.
+
+The radius schedule s(sigma) is set by percentiles of sigma over the cloud's
+queries. Fitted per tile, the percentiles differ from tile to tile, so a site
+in the overlap of two tiles gets two radii, two patches and two UDF values, and
+the tiles' surfaces drift apart at the seam. The scan's percentiles are instead
+estimated once, from the coarse queries of a few tiles spread over the range of
+tile populations, stored in the manifest and used by every tile.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from pipeline.tiling.tiler import TileManifest
+
+#: Tiles whose sigma is pooled (the cost is their patch-selection stage, once).
+SAMPLE_TILES = 4
+
+
+def scan_sigma_percentiles(
+    manifest: TileManifest, options: Any = None, *, sample_tiles: int = SAMPLE_TILES
+) -> list[float] | None:
+    """The p10/p40/p60/p90 of sigma over sample tiles of a scan (None: no tile has
+    a query with enough points, or the mode is not adaptive).
+
+    Parameters
+    ----------
+    manifest : TileManifest
+    options : ReconstructOptions, optional
+        The tiles' options (``resolution`` is the plan's).
+    sample_tiles : int
+        Tiles pooled: evenly spaced ranks of the tiles sorted by point count, so
+        both the dense middle of a scan and its sparse edges count.
+    """
+    import dataclasses
+
+    from pipeline.reconstruct import ReconstructOptions, coarse_sigma
+    from pipeline.tiling.run import tile_unit_cube
+
+    opts = dataclasses.replace(
+        options if options is not None else ReconstructOptions(),
+        resolution=manifest.plan.resolution,
+    )
+    if opts.mode != "adaptive" or not manifest.tiles:
+        return None
+    ranked = sorted(manifest.tiles, key=lambda e: -e.n_points)
+    picks = np.unique(np.linspace(0, len(ranked) - 1, min(sample_tiles, len(ranked))).round())
+    sigmas = []
+    for i in picks.astype(int):
+        entry = ranked[i]
+        tile = manifest.plan.tile(entry.index)
+        unit = tile_unit_cube(tile, manifest.plan)
+        sigmas.append(coarse_sigma(unit.forward(manifest.points(entry) - tile.grid[0]), opts))
+    sigma = np.concatenate(sigmas)
+    if len(sigma) == 0:
+        return None
+    return [float(v) for v in np.percentile(sigma, [10, 40, 60, 90])]
