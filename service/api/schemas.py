@@ -62,7 +62,9 @@ class JobPublic(BaseModel):
         arts = []
         for a in rec.artifacts:
             url = None
-            if a.kind == "mesh":
+            if "/" in a.name:  # a tiled job's per-tile outputs
+                url = f"{base}/v1/jobs/{rec.id}/artifacts/{a.name}"
+            elif a.kind == "mesh":
                 url = f"{base}/v1/jobs/{rec.id}/mesh?format={a.name.rsplit('.', 1)[-1]}"
             elif a.kind == "report":
                 url = f"{base}/v1/jobs/{rec.id}/report"

@@ -224,22 +224,56 @@ def get_mesh(
     if art is None:
         raise HTTPException(404, f"job {job_id} has no {format} mesh (formats: {rec.formats})")
     filename = f"{rec.name or rec.id}.{format}".replace('"', "")
+    return _serve(services, art, filename, redirect)
+
+
+_MEDIA = {".obj": "text/plain", ".glb": "model/gltf-binary", ".json": "application/json"}
+
+
+def _serve(services: Services, art, filename: str, redirect: bool | None) -> Response:
+    """Stream a stored artifact, or redirect to a presigned URL (S3, when asked/set)."""
     want_redirect = services.settings.download_redirect if redirect is None else redirect
     if want_redirect and services.storage.supports_presign:
         url = services.storage.presign_get(
             art.key, expires_s=services.settings.presign_expiry_s, filename=filename
         )
         return RedirectResponse(url, status_code=307)
+    suffix = "." + filename.rsplit(".", 1)[-1] if "." in filename else ""
     return StreamingResponse(
         services.storage.iter_bytes(art.key),
-        media_type={"obj": "text/plain", "glb": "model/gltf-binary"}.get(
-            format, "application/octet-stream"
-        ),
+        media_type=_MEDIA.get(suffix, "application/octet-stream"),
         headers={
             "Content-Length": str(art.bytes),
             "Content-Disposition": f'attachment; filename="{filename}"',
         },
     )
+
+
+@router.get(
+    "/{job_id}/artifacts/{name:path}",
+    summary="Download any stored output by name (e.g. a tiled job's tile_meshes/*.ply)",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}},
+        307: {"description": "presigned URL"},
+    },
+)
+def get_artifact(
+    job_id: str,
+    name: str,
+    services: ServicesDep,
+    tenant: TenantDep,
+    redirect: bool | None = Query(
+        None, description="redirect to a presigned S3 URL (default: setting)"
+    ),
+) -> Response:
+    rec = get_record(services, tenant, job_id)
+    require_succeeded(rec)
+    art = rec.artifact(name)
+    if art is None or art.kind == "input":
+        names = [a.name for a in rec.artifacts if a.kind != "input"]
+        raise HTTPException(404, f"job {job_id} has no output {name!r} (outputs: {names})")
+    return _serve(services, art, name.rsplit("/", 1)[-1].replace('"', ""), redirect)
 
 
 @router.get(

@@ -52,6 +52,8 @@ def create_upload(body: UploadCreate, services: ServicesDep, tenant: TenantDep) 
         formats=body.formats,
         name=body.name,
         tags=body.tags,
+        voxel=body.voxel,
+        tile_meshes=body.tile_meshes,
     )
     part = max(s.upload_part_bytes, S3_MIN_PART, math.ceil(body.size / S3_MAX_PARTS))
     n_parts = max(1, math.ceil(body.size / part))
