@@ -47,6 +47,11 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     p.add_argument(
+        "--readme",
+        type=Path,
+        help="also rewrite the results block of this README (between its geola-eval markers)",
+    )
+    p.add_argument(
         "--report-only",
         action="store_true",
         help="rebuild tables/plots/summary from <out>/records.json without rerunning",
@@ -69,6 +74,7 @@ def _command_line(args: argparse.Namespace, suite: str) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pipeline.evaluation.report import readme_section, update_readme
     from pipeline.evaluation.suite import SuiteConfig, load_records, run_suite, write_report
 
     suite = "quick" if args.quick else args.suite
@@ -111,7 +117,7 @@ def _run(args: argparse.Namespace) -> int:
                     (v, s) for v in cfg.variants for s in rec["floors"] if (v, s) not in done
                 ]
                 cfg.extra["interrupted"] = True
-            write_report(
+            data = write_report(
                 cfg,
                 rec["records"],
                 rec["floors"],
@@ -119,7 +125,11 @@ def _run(args: argparse.Namespace) -> int:
                 runtime=rec.get("meta", {}).get("runtime_s", rec.get("elapsed_s", 0.0)),
             )
         else:
-            run_suite(cfg, log=lambda s: print(s, flush=True))
+            data = run_suite(cfg, log=lambda s: print(s, flush=True))
+        if args.readme:
+            link = os.path.relpath(out / "summary.md", args.readme.parent)
+            update_readme(args.readme, readme_section(data, link))
+            print(f"updated {args.readme}")
     except (ValueError, FileNotFoundError) as exc:
         print(f"geola eval: {exc}", file=sys.stderr)
         return 2

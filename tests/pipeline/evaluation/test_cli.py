@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from pipeline.cli import main
+from pipeline.evaluation.report import README_BEGIN, README_END
 from pipeline.evaluation.suite import SuiteConfig, run_suite
 from tests.paths import MESHES
 
@@ -32,6 +33,10 @@ def test_cli_report_only_rebuilds_from_records(tmp_path):
     )
     run_suite(cfg, log=lambda s: None)
     (tmp_path / "summary.md").unlink()
-    assert main(["eval", "--quick", "--out", str(tmp_path), "--report-only"]) == 0
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{README_BEGIN}\n{README_END}\n")
+    args = ["eval", "--quick", "--out", str(tmp_path), "--report-only", "--readme", str(readme)]
+    assert main(args) == 0
     assert "**Not run**" in (tmp_path / "summary.md").read_text()
+    assert "(summary.md)" in readme.read_text()  # linked relative to the README
     assert json.loads((tmp_path / "records.json").read_text())["partial"] is False

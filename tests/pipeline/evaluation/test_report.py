@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import math
 
-from pipeline.evaluation.report import category_means, variant_table, write_json
+import pytest
+
+from pipeline.evaluation.report import (
+    README_BEGIN,
+    README_END,
+    category_means,
+    readme_section,
+    update_readme,
+    variant_table,
+    write_json,
+)
 from pipeline.evaluation.suite import load_records
 from pipeline.metrics import failed_metrics
 
@@ -54,3 +64,34 @@ def test_json_round_trip_keeps_inf(tmp_path):
     write_json({"records": [failed_metrics()]}, tmp_path / "r.json")
     back = load_records(tmp_path / "r.json")
     assert math.isinf(back["records"][0]["cd"]) and back["records"][0]["failed"] is True
+
+
+def test_readme_block_is_replaced_from_the_means(tmp_path):
+    data = {
+        "meta": {
+            "command": "geola eval --quick",
+            "shapes": ["a", "b"],
+            "variants": ["noisy"],
+            "methods": ["x", "y"],
+            "resolution": 64,
+            "runtime_s": 120.0,
+            "machine": {"cpu": "cpu", "cores": 2, "torch": "2", "torch_threads": 1},
+            "finished": "today",
+        },
+        "means": category_means(RECORDS, FLOORS),
+        "records": RECORDS,
+    }
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# t\n\nbefore\n{README_BEGIN}\nold\n{README_END}\nafter\n")
+    update_readme(readme, readme_section(data, "results/quick/summary.md"))
+    text = readme.read_text()
+    assert text.startswith("# t\n\nbefore\n") and text.endswith("after\n") and "old" not in text
+    row = next(ln for ln in text.splitlines() if ln.startswith("| noisy |"))
+    # x: CD 0.21 over its one mesh (best, bold), F1 0.45 with the failure as 0
+    assert row == "| noisy | 0.250 / 0.940 | **0.210** / 0.450 (1 failed) | 0.600 / **0.500** |"
+    assert "2 shapes x 1 variants x 2 methods" in text and "1 of 4 runs failed" in text
+    update_readme(readme, readme_section(data, "x.md"))  # idempotent: one block stays
+    assert readme.read_text().count(README_BEGIN) == 1
+    (tmp_path / "bare.md").write_text("no markers\n")
+    with pytest.raises(ValueError, match="no"):
+        update_readme(tmp_path / "bare.md", "x")
