@@ -50,14 +50,12 @@ def _table(title: str, header: list[str], rows: list[list]) -> None:
         print(fmt.format(*r))
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--upload-mib", type=int, default=64, help="size of the synthetic NPY upload")
-    ap.add_argument("--resolution", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=3)
-    args = ap.parse_args()
-
-    tmp = Path(tempfile.mkdtemp(prefix="geola-bench-"))
+def start_stack(
+    tmp: Path, procs: list, *, worker_env: dict | None = None
+) -> tuple[httpx.Client, dict]:
+    """SeaweedFS, one CPU Celery worker and the API on free ports, as the tests
+    run them; the servers go into ``procs`` for :func:`stop_all`. Returns a
+    client of the API with the bench tenant's key, and the settings."""
     tag = secrets.token_hex(3)
     key = "gk_bench_" + secrets.token_hex(8)
     sw = stack.start_seaweed(tmp / "sw", access_key="bench" + tag, secret_key=secrets.token_hex(16))
@@ -72,24 +70,56 @@ def main() -> int:
         "GEOLA_UPLOAD_PART_BYTES": str(8 * 1024**2),
         "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
     }  # fmt: skip
-    procs = []
+    procs.append(sw)
+    stack.ensure_redis("redis://127.0.0.1:6379/0")
+    procs.append(
+        stack.start_worker(
+            {**env, **(worker_env or {})},
+            queues=[env["GEOLA_QUEUE_GPU"], env["GEOLA_QUEUE_CPU"]],
+            name=f"bench{tag}@%h",
+            log=tmp / "worker.log",
+        )
+    )
+    port = stack.free_port()
+    procs.append(stack.start_api(env, port=port, log=tmp / "api.log"))
+    c = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"X-API-Key": key}, timeout=600)
+    while c.get("/readyz").json()["workers"]["count"] < 1:
+        time.sleep(0.5)
+    return c, env
+
+
+def stop_all(procs: list, env: dict | None, tmp: Path) -> None:
+    """Stop the API and worker, then SeaweedFS; drop the bench's Redis keys and files."""
+    import shutil
+    import subprocess
+
+    import redis
+
+    for p in reversed(procs):
+        if isinstance(p, subprocess.Popen):
+            stack.stop(p, grace=15)
+        else:
+            p.stop()
+    if env is not None:
+        r = redis.Redis.from_url(env["GEOLA_REDIS_URL"])
+        keys = list(r.scan_iter(match=env["GEOLA_REDIS_PREFIX"] + "*"))
+        if keys:
+            r.delete(*keys)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--upload-mib", type=int, default=64, help="size of the synthetic NPY upload")
+    ap.add_argument("--resolution", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+
+    tmp = Path(tempfile.mkdtemp(prefix="geola-bench-"))
+    procs: list = []
+    env = None
     try:
-        stack.ensure_redis("redis://127.0.0.1:6379/0")
-        procs.append(
-            stack.start_worker(
-                env,
-                queues=[env["GEOLA_QUEUE_GPU"], env["GEOLA_QUEUE_CPU"]],
-                name=f"bench{tag}@%h",
-                log=tmp / "worker.log",
-            )
-        )
-        port = stack.free_port()
-        procs.append(stack.start_api(env, port=port, log=tmp / "api.log"))
-        c = httpx.Client(
-            base_url=f"http://127.0.0.1:{port}", headers={"X-API-Key": key}, timeout=600
-        )
-        while c.get("/readyz").json()["workers"]["count"] < 1:
-            time.sleep(0.5)
+        c, env = start_stack(tmp, procs)
 
         # 1. streamed multipart upload of a synthetic NPY cloud (parsed by read_points)
         n = args.upload_mib * 1024**2 // 24
@@ -206,18 +236,7 @@ def main() -> int:
             f"\nmachine: {os.cpu_count()} CPUs, {os.uname().nodename}; worker -c 1 prefork, OMP_NUM_THREADS=1"
         )
     finally:
-        for p in reversed(procs):
-            stack.stop(p, grace=15)
-        sw.stop()
-        import redis
-
-        r = redis.Redis.from_url(env["GEOLA_REDIS_URL"])
-        keys = list(r.scan_iter(match=env["GEOLA_REDIS_PREFIX"] + "*"))
-        if keys:
-            r.delete(*keys)
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
+        stop_all(procs, env, tmp)
     return 0
 
 
