@@ -120,12 +120,14 @@ def fill_grid(
     rule: str = "paper",
     spacing: float | None = None,
     gate: float = 1.25,
+    partial: bool = True,
 ) -> int:
     """Fill, in place, the unknown sites whose needed neighbours are known.
 
     Edge midpoints come from their 2 coarse ends, face centres from their 4 edge
-    midpoints, cell centres from their 6 face centres; a site is filled only if all
-    its neighbours of the previous kind are known (evaluated or filled). Evaluated
+    midpoints, cell centres from their 6 face centres, each by ``rule`` where all
+    its neighbours of the previous kind are known (evaluated or filled), else
+    (``partial``) from the known ones. Evaluated
     values are never overwritten. With ``rule="paper"`` each is the mean; with
     ``rule="kink"`` each odd axis gives a kink-aware 1-D estimate (module
     docstring) and the site takes the mean of those over its odd axes.
@@ -143,6 +145,10 @@ def fill_grid(
         "kink" is used where the two ends sum to less than ``gate`` times their
         distance (1 = exactly where a 1-Lipschitz field can have its kink between
         them; a little more absorbs the network's error).
+    partial : bool
+        Then fill what is still unknown but has some known neighbours of the
+        previous kind with their mean (:func:`_fill_partial`); False keeps the
+        strict rule (a site needs all its neighbours).
 
     Returns
     -------
@@ -180,4 +186,34 @@ def fill_grid(
                 kview = known[tgt]
                 kview[ok] = True
                 filled += int(ok.sum())
+            if partial:
+                filled += _fill_partial(grid, known, par, axes)
     return filled
+
+
+def _fill_partial(grid: np.ndarray, known: np.ndarray, par: tuple, axes: list[int]) -> int:
+    """Sites of parity ``par`` still unknown but with some known stencil neighbours
+    get the mean of those (each within one fine spacing of the truth: a UDF is
+    1-Lipschitz). Why: a coarse corner with too few points to be evaluated
+    leaves its edges, then its faces, then the cell centre unknown, and that
+    cell can straddle the surface: a hole in the field exactly where the
+    extractor's cover must be closed (abc_00009484, EVAL ``noisy``, 256: 31 % of
+    the corners of the cells where the field exceeded 2 h on the GT surface)."""
+    tgt = _sl(par)
+    todo = ~known[tgt]
+    if not todo.any():
+        return 0
+    total = np.zeros(todo.shape, dtype=np.float64)
+    count = np.zeros(todo.shape, dtype=np.int32)
+    for a in axes:
+        for step in (-1, 1):
+            sh = tuple(step if b == a else 0 for b in range(3))
+            k = known[_sl(par, sh)]
+            total += np.where(k, grid[_sl(par, sh)], 0.0)
+            count += k
+    use = todo & (count > 0)
+    if use.any():
+        view = grid[tgt]
+        view[use] = (total[use] / count[use]).astype(grid.dtype)
+        known[tgt] |= use
+    return int(use.sum())

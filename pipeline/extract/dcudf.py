@@ -35,9 +35,11 @@ DEFAULT_ISO = 1.2  # grid spacings; below about 0.9 the cover breaks into tunnel
 #: gaps, and the cut keeps almost nothing (fandisk, EVAL `noisy`, 256: 0.1 % of
 #: the cover's faces kept at 1.2 h, 48 % at 1.6 h).
 AUTO_ISOS = (DEFAULT_ISO, 1.6, 2.0)
-#: A cut that keeps less than this fraction of the cover's faces has failed (a
-#: healthy cut keeps one of two layers, 40-52 % measured); the next level is tried.
+#: A cut that keeps less than MIN or more than MAX of the cover's faces has
+#: failed (a healthy cut keeps one of two layers, 40-60 % measured): the next
+#: level is tried. Above MAX the cut could not separate the layers (both kept).
 MIN_KEPT_FRACTION = 0.2
+MAX_KEPT_FRACTION = 0.85
 
 
 @dataclass
@@ -88,9 +90,10 @@ def extract_mesh(
         Min and max corner; the box must be a cube (equal spacing on all axes).
     iso : float, optional
         Level of the double cover in grid spacings. By default the levels of
-        :data:`AUTO_ISOS` are tried in turn until the cut keeps at least
-        :data:`MIN_KEPT_FRACTION` of the cover (``info["iso_tried"]`` lists
-        them); a given value is used alone.
+        :data:`AUTO_ISOS` are tried in turn until the cut keeps between
+        :data:`MIN_KEPT_FRACTION` and :data:`MAX_KEPT_FRACTION` of the cover
+        (``info["iso_tried"]`` lists them; if none does, the attempt that kept
+        the most is returned); a given value is used alone.
     cut : bool
         Cut the double cover to one layer (default). ``False`` returns the shrunk
         double cover (two coincident layers), as DCUDF does without its cut.
@@ -134,6 +137,7 @@ def extract_mesh(
     tried: list[dict] = []
     timings: dict[str, float] = {}
     cpu: dict[str, float] = {}  # process CPU seconds per step: a check on noisy wall times
+    best: tuple | None = None  # (kept fraction, x, faces, info) of the fullest failed attempt
     for i, level in enumerate(levels):
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
@@ -156,8 +160,13 @@ def extract_mesh(
             cpu[k] = cpu.get(k, 0.0) + v
         kept = len(faces) / max(info["cover_faces"], 1)
         tried.append({"iso": level, "kept_fraction": round(kept, 4)})
-        if not cut or kept >= MIN_KEPT_FRACTION:
+        if not cut or MIN_KEPT_FRACTION <= kept <= MAX_KEPT_FRACTION:
             break
+        if best is None or kept > best[0]:
+            best = (kept, x, faces, info)
+    else:
+        if best is not None:  # every level failed: both layers beat almost nothing
+            _, x, faces, info = best
     info["iso_tried"] = tried
     c0 = time.process_time()
     t0 = time.perf_counter()

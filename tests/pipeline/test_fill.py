@@ -29,10 +29,33 @@ def test_only_where_the_neighbours_exist():
     known[0:3:2, 0:3:2, 0:3:2] = True  # one coarse cell: its 8 corners
     known[8, 8, 8] = True  # an isolated corner
     grid = np.where(known, truth, 10.0).astype(np.float32)
-    filled = fill_grid(grid, known)
+    filled = fill_grid(grid, known, partial=False)
     assert filled == 27 - 8  # the cell's 12 edges, 6 faces, 1 centre
     np.testing.assert_array_equal(grid[:3, :3, :3], truth[:3, :3, :3])
     assert known.sum() == 28 and grid[7, 8, 8] == 10.0
+
+
+def test_partial_stencils_take_the_known_neighbours():
+    """A coarse cell with one corner missing (too few points to evaluate it) would
+    stay unknown inside; with ``partial`` its sites take their known neighbours'
+    mean, within one fine spacing of a 1-Lipschitz field."""
+    n = 5
+    truth = _linear(n)
+    known = np.zeros((n, n, n), bool)
+    known[0:3:2, 0:3:2, 0:3:2] = True
+    known[2, 2, 2] = False  # the missing corner
+    grid = np.where(known, truth, 10.0).astype(np.float32)
+    strict = grid.copy()
+    fill_grid(strict, known.copy(), partial=False)
+    assert strict[1, 1, 1] == 10.0  # the cell centre is a hole in the field
+    k = known.copy()
+    fill_grid(grid, k)
+    inside = np.ones((3, 3, 3), bool)
+    inside[2, 2, 2] = False  # the coarse corner is not a fill site: it stays unknown
+    assert k[:3, :3, :3][inside].all() and not k[2, 2, 2]
+    step = np.abs(np.diff(truth, axis=0)).max()  # one fine spacing of this field
+    assert np.abs(grid[:3, :3, :3] - truth[:3, :3, :3])[inside].max() <= step
+    assert grid[4, 4, 4] == 10.0  # nothing invented far from known sites
 
 
 def test_evaluated_values_are_kept():
