@@ -43,9 +43,20 @@ def category_of(stem: str) -> str:
 #: Named suites: shapes (None = every mesh found), variants, methods, resolution,
 #: whether the real scans are run, and the variant used for the previews.
 SUITES: dict[str, dict] = {
+    # every shape x variant x method + the real scans at 128: about 85 min on the
+    # project's 2-core CPU box (results/dev); the same at 256 is "dev256"
     "dev": {
         "shapes": None,
         # run order: the variants where methods differ first, saturated clean last
+        "variants": ("noisy", "outliers", "sparse", "clean"),
+        "methods": METHODS,
+        "resolution": 128,
+        "scans": True,
+        "preview_variant": "noisy",
+    },
+    # the product's default grid: an estimated 4-5 h on 2 CPU cores (minutes on a GPU)
+    "dev256": {
+        "shapes": None,
         "variants": ("noisy", "outliers", "sparse", "clean"),
         "methods": METHODS,
         "resolution": 256,
