@@ -308,6 +308,17 @@ def main(argv: list[str] | None = None) -> int:
         from pipeline.tiling.tiler import TileManifest
 
         man = TileManifest.load(tiles_dir)
+        if man.sigma_percentiles is None:  # what the local run and the fan-out do after tiling
+            from pipeline.reconstruct import ReconstructOptions
+            from pipeline.tiling.schedule import scan_sigma_percentiles
+
+            t = time.perf_counter()
+            man.sigma_percentiles = scan_sigma_percentiles(
+                man, ReconstructOptions(resolution=a.resolution, device=a.device)
+            )
+            man.save()
+            figures["schedule_s"] = time.perf_counter() - t
+            print(f"\nscan-wide radius schedule from 4 sample tiles: {figures['schedule_s']:.1f} s")
         names = connected_subset(man, a.recon_tiles)
         print(
             f"\n## Reconstruction of {len(names)} neighbouring tiles (of {len(man.tiles)}; "
