@@ -310,14 +310,11 @@ def main(argv: list[str] | None = None) -> int:
         man = TileManifest.load(tiles_dir)
         if man.sigma_percentiles is None:  # what the local run and the fan-out do after tiling
             from pipeline.reconstruct import ReconstructOptions
-            from pipeline.tiling.schedule import scan_sigma_percentiles
+            from pipeline.tiling.schedule import share_scan_schedule
 
-            t = time.perf_counter()
-            man.sigma_percentiles = scan_sigma_percentiles(
+            figures["schedule_s"] = share_scan_schedule(
                 man, ReconstructOptions(resolution=a.resolution, device=a.device)
             )
-            man.save()
-            figures["schedule_s"] = time.perf_counter() - t
             print(f"\nscan-wide radius schedule from 4 sample tiles: {figures['schedule_s']:.1f} s")
         names = connected_subset(man, a.recon_tiles)
         print(

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.tiling.run import PipelineTile, TileError, TileResult, reconstruct_tile
-from pipeline.tiling.schedule import scan_sigma_percentiles
+from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 
 from .runner import finish_job
@@ -107,10 +107,7 @@ def fan_out(
         except (ValueError, OSError) as exc:
             _finish_tiled(store, live, rec, "failed", f"tiling failed: {type(exc).__name__}: {exc}")
             return "failed"
-        t_sched = time.perf_counter()
-        manifest.sigma_percentiles = scan_sigma_percentiles(manifest, _options(rec, settings))
-        manifest.timings["schedule"] = time.perf_counter() - t_sched
-        manifest.save()
+        share_scan_schedule(manifest, _options(rec, settings))
         for e in manifest.tiles:
             store.storage.put_file(prefix + e.file, manifest.directory / e.file)
         store.storage.put_file(prefix + MANIFEST, manifest.directory / MANIFEST)

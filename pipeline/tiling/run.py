@@ -25,7 +25,7 @@ import numpy as np
 
 from pipeline.tiling.merge import MergedMesh, TileMesh, merge_tiles
 from pipeline.tiling.plan import Tile, TilingPlan, grid_margin_normalised
-from pipeline.tiling.schedule import scan_sigma_percentiles
+from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import TileManifest, tile_scan
 
 ProgressCallback = Callable[[str, float], None]  # (stage, overall fraction 0..1)
@@ -294,10 +294,7 @@ def reconstruct_tiled(
         )
         recon = reconstructor if reconstructor is not None else PipelineTile(options)
         if isinstance(recon, PipelineTile):
-            t_sched = time.perf_counter()
-            manifest.sigma_percentiles = scan_sigma_percentiles(manifest, options)
-            manifest.timings["schedule"] = time.perf_counter() - t_sched
-            manifest.save()
+            share_scan_schedule(manifest, options)
         t_tile = time.perf_counter()
         names = [e.name for e in manifest.tiles]
         results = _run_tiles(

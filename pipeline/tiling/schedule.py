@@ -58,3 +58,16 @@ def scan_sigma_percentiles(
     if len(sigma) == 0:
         return None
     return [float(v) for v in np.percentile(sigma, [10, 40, 60, 90])]
+
+
+def share_scan_schedule(manifest: TileManifest, options: Any = None) -> float:
+    """Estimate the scan's schedule and store it in the manifest (saved), as every
+    path does right after tiling (local run, Celery fan-out, benchmark); returns
+    the seconds it took (also ``manifest.timings["schedule"]``)."""
+    import time
+
+    t0 = time.perf_counter()
+    manifest.sigma_percentiles = scan_sigma_percentiles(manifest, options)
+    manifest.timings["schedule"] = time.perf_counter() - t0
+    manifest.save()
+    return manifest.timings["schedule"]
