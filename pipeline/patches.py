@@ -23,10 +23,23 @@ import numpy as np
 
 from .queries import Neighbours
 
-__all__ = ["build_patches", "hashed_uniform", "resample_columns"]
+__all__ = ["build_patches", "hashed_uniform", "lattice_keys", "resample_columns"]
 
 _MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def lattice_keys(ijk: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(m,) uint64 keys of integer lattice positions (m, 3), mixed with ``seed``:
+    the ``site_keys`` of :func:`build_patches` (equal positions, equal keys)."""
+    u = np.asarray(ijk, dtype=np.int64).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        return (
+            u[:, 0] * _GOLDEN
+            ^ u[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+            ^ u[:, 2] * np.uint64(0x165667B19E3779F9)
+            ^ np.uint64(seed) * np.uint64(0x27D4EB2F165667C5)
+        )
 
 
 def hashed_uniform(keys: np.ndarray, n: int) -> np.ndarray:

@@ -42,7 +42,7 @@ from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
 from .outliers import MODES as OUTLIER_MODES
 from .outliers import find_outliers
-from .patches import build_patches
+from .patches import build_patches, lattice_keys
 from .queries import (
     Grid,
     Neighbours,
@@ -258,14 +258,7 @@ def _site_keys(
     every tile that evaluates it (:func:`pipeline.patches.build_patches`)."""
     h_world = grid.h / unit.scale
     w = np.rint(unit.inverse(grid.xyz(sites), offset=offset) / h_world).astype(np.int64)
-    u = w.astype(np.uint64)
-    with np.errstate(over="ignore"):
-        return (
-            u[:, 0] * np.uint64(0x9E3779B97F4A7C15)
-            ^ u[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
-            ^ u[:, 2] * np.uint64(0x165667B19E3779F9)
-            ^ np.uint64(seed) * np.uint64(0x27D4EB2F165667C5)
-        )
+    return lattice_keys(w, seed)
 
 
 def _coarse_sigma(
