@@ -1,0 +1,371 @@
+"""The one configuration of a reconstruction: every default, every rule, once.
+
+:class:`ReconstructConfig` is frozen and nested by stage (sampling, radius,
+fill, extract, runtime); a value that exists is valid, because each section
+checks itself when it is built. Everything else derives from it:
+
+- the CLI flags (``pipeline/cli/reconstruct.py`` walks :data:`OPTIONS`),
+- the service's request schema and its validation (``service/api/options.py``
+  builds the config from the request with :meth:`ReconstructConfig.from_flat`,
+  so whatever the API accepts the pipeline runs),
+- the worker and the tiler (``ReconstructConfig.from_flat(record.options)``;
+  the tile overlap reads :attr:`ReconstructConfig.max_patch_radius`),
+- the report (``report["options"]`` is :meth:`ReconstructConfig.to_flat`).
+
+Options have *flat* names (``resolution``, ``r0``, ``fill`` ...): the CLI flag,
+the API field and the report key. :data:`OPTIONS` maps each to its section.
+A new option is one field here, with its help text and ``public=True`` when
+the service should accept it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field, fields, replace
+from enum import StrEnum
+from typing import Any, get_type_hints
+
+from .device import DEVICE_HELP, check_device
+
+__all__ = [
+    "ConfigError",
+    "ExtractConfig",
+    "FillConfig",
+    "FillRule",
+    "Mode",
+    "OPTIONS",
+    "OutlierMode",
+    "RadiusConfig",
+    "ReconstructConfig",
+    "RuntimeConfig",
+    "SamplingConfig",
+    "check_resolution",
+    "check_voxel",
+]
+
+
+class ConfigError(ValueError):
+    """A bad option; the message names it, the value and what is allowed."""
+
+
+class Mode(StrEnum):
+    """``adaptive``: the geometry-aware scheme (coarse grid, r(sigma), refinement,
+    fill); ``baseline``: plain LoSF (every near-surface fine site, fixed r0)."""
+
+    ADAPTIVE = "adaptive"
+    BASELINE = "baseline"
+
+
+class FillRule(StrEnum):
+    """How unevaluated fine sites are filled (:mod:`pipeline.fill`)."""
+
+    KINK = "kink"
+    PAPER = "paper"
+
+
+class OutlierMode(StrEnum):
+    """``auto`` drops stray points (:mod:`pipeline.outliers`); ``off`` keeps all."""
+
+    AUTO = "auto"
+    OFF = "off"
+
+
+#: r0 is stated at this resolution and scaled by REFERENCE_RESOLUTION / resolution,
+#: so the radius is the same number of voxels (about 4.4) at every resolution.
+REFERENCE_RESOLUTION = 256
+#: The smallest grid the pipeline runs; even sizes only (the coarse lattice is
+#: every other fine site).
+MIN_RESOLUTION = 8
+
+
+def check_resolution(resolution: object, *, maximum: int | None = None) -> int:
+    """The resolution as an int, or ConfigError (the pipeline's rule: even, >= 8)."""
+    if isinstance(resolution, bool) or not isinstance(resolution, int | float | str):
+        raise ConfigError(f"resolution must be an even integer >= 8, got {resolution!r}")
+    try:
+        value = float(resolution)
+    except ValueError:
+        raise ConfigError(f"resolution must be an even integer >= 8, got {resolution!r}") from None
+    if not math.isfinite(value) or value != int(value) or value < MIN_RESOLUTION or value % 2:
+        raise ConfigError(f"resolution must be an even integer >= 8, got {resolution!r}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(f"resolution must be at most {maximum}, got {int(value)}")
+    return int(value)
+
+
+def check_voxel(voxel: object) -> float | str | None:
+    """A tiled run's site spacing: a finite positive length, ``"auto"`` (from the
+    point spacing) or None (not tiled); ConfigError otherwise."""
+    if voxel is None or (isinstance(voxel, str) and voxel.strip() == ""):
+        return None
+    if isinstance(voxel, str) and voxel.strip().lower() == "auto":
+        return "auto"
+    if isinstance(voxel, bool):
+        raise ConfigError(f"voxel must be a positive length or 'auto', got {voxel!r}")
+    try:
+        value = float(voxel)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ConfigError(f"voxel must be a positive length or 'auto', got {voxel!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"voxel must be a finite positive length or 'auto', got {voxel!r}")
+    return value
+
+
+def _opt(default: Any, help: str, *, public: bool = False, factory: Any = None) -> Any:
+    """A config field with its help text; ``public`` ones the service accepts."""
+    meta = {"help": help, "public": public}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _fail(name: str, value: Any, rule: str) -> None:
+    raise ConfigError(f"{name} must be {rule}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Where the queries go and which points each one sees."""
+
+    resolution: int = _opt(
+        256, "fine-grid resolution (even, >= 8): resolution - 1 sites per axis", public=True
+    )
+    min_neighbours: int = _opt(5, "a query needs more than this many points within r0 (LoSF: 5)")
+    gather_k: int = _opt(256, "nearest points gathered per query (patches subsample them)")
+    refine_threshold: float | None = _opt(
+        0.05, "adaptive: coarse queries with sigma above this refine their 3x3x3 block (None: off)"
+    )
+    outliers: OutlierMode = _opt(OutlierMode.AUTO, "drop stray points before patching (auto|off)")
+    seed: int = _opt(0, "seed of the random patch subsets")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "resolution", check_resolution(self.resolution))
+        if not isinstance(self.min_neighbours, int) or self.min_neighbours < 0:
+            _fail("min_neighbours", self.min_neighbours, "an integer >= 0")
+        if not isinstance(self.gather_k, int) or self.gather_k < self.min_neighbours + 1:
+            _fail("gather_k", self.gather_k, "an integer > min_neighbours")
+        t = self.refine_threshold
+        if t is not None and not (isinstance(t, int | float) and math.isfinite(t) and t >= 0):
+            _fail("refine_threshold", t, "a finite number >= 0 or None")
+        object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
+        if not isinstance(self.seed, int):
+            _fail("seed", self.seed, "an integer")
+
+
+@dataclass(frozen=True)
+class RadiusConfig:
+    """The patch radius r(sigma) = r0 s(sigma) (:mod:`pipeline.radius`)."""
+
+    r0: float = _opt(0.018, "base patch radius at resolution 256, unit-cube units (LoSF)")
+    s_max: float = _opt(1.35, "largest radius factor (flattest 10 % of queries)")
+    s_min: float = _opt(2.0 / 3.0, "smallest radius factor (most curved 10 %)")
+    alpha: float = _opt(0.5, "shape of s(sigma) between p10 and p40")
+    beta: float = _opt(1.5, "shape of s(sigma) between p60 and p90")
+    sigma_percentiles: tuple[float, float, float, float] | None = _opt(
+        None, "fixed (p10, p40, p60, p90) of sigma instead of the cloud's own (tiles share them)"
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("r0", "s_max", "s_min", "alpha", "beta"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                _fail(name, v, "a finite number")
+        if not self.r0 > 0:
+            _fail("r0", self.r0, "> 0")
+        if not 0 < self.s_min <= 1 <= self.s_max:
+            raise ConfigError(f"need 0 < s_min <= 1 <= s_max, got {self.s_min}, {self.s_max}")
+        if self.sigma_percentiles is not None:
+            try:
+                p = tuple(float(v) for v in self.sigma_percentiles)
+            except (TypeError, ValueError):
+                p = ()
+            if len(p) != 4 or not 0 <= p[0] <= p[1] <= p[2] <= p[3] <= 1 / 3:
+                _fail("sigma_percentiles", self.sigma_percentiles, "4 ascending values in [0, 1/3]")
+            object.__setattr__(self, "sigma_percentiles", p)
+
+    def r0_at(self, resolution: int) -> float:
+        """r0 at ``resolution`` (the same number of voxels at every resolution)."""
+        return self.r0 * REFERENCE_RESOLUTION / resolution
+
+    @property
+    def max_factor(self) -> float:
+        """The largest s(sigma): patches never reach beyond r0 * max_factor."""
+        return max(self.s_max, 1.0)
+
+
+@dataclass(frozen=True)
+class FillConfig:
+    """Filling of the fine sites the adaptive mode did not evaluate."""
+
+    fill: FillRule = _opt(
+        FillRule.KINK, "rule for unevaluated fine sites: kink-aware (default) or the paper's means"
+    )
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fill", _enum(FillRule, "fill", self.fill))
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    """DCUDF mesh extraction (:mod:`pipeline.extract`)."""
+
+    iso: float | None = _opt(
+        None, "iso-value in grid spacings (None: 1.2 h, retried at 1.6/2.0 h when the cut fails)"
+    )
+    cut: bool = _opt(True, "min-cut the double cover to one layer (open surfaces)")
+
+    def __post_init__(self) -> None:
+        if self.iso is not None and not (
+            isinstance(self.iso, int | float) and math.isfinite(self.iso) and self.iso > 0
+        ):
+            _fail("iso", self.iso, "a finite number > 0 or None")
+        if not isinstance(self.cut, bool):
+            _fail("cut", self.cut, "true or false")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Where the work runs and with which network."""
+
+    device: str = _opt("auto", f"compute device: {DEVICE_HELP}")
+    weights: str | None = _opt(None, "network weights (None: the shipped checkpoint)")
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "device", check_device(self.device))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if self.weights is not None and not isinstance(self.weights, str):
+            object.__setattr__(self, "weights", str(self.weights))
+
+
+def _enum(kind: type[StrEnum], name: str, value: Any) -> Any:
+    try:
+        return kind(value)
+    except ValueError:
+        allowed = ", ".join(m.value for m in kind)
+        raise ConfigError(f"{name} must be one of {allowed}, got {value!r}") from None
+
+
+_SECTIONS: dict[str, type] = {
+    "sampling": SamplingConfig,
+    "radius": RadiusConfig,
+    "fill": FillConfig,
+    "extract": ExtractConfig,
+    "runtime": RuntimeConfig,
+}
+
+
+@dataclass(frozen=True)
+class Option:
+    """One flat option: its name, its section, default, type and help text."""
+
+    name: str
+    section: str | None  # None: top-level (mode)
+    default: Any
+    type: Any
+    help: str
+    public: bool
+
+
+def _options() -> dict[str, Option]:
+    out = {
+        "mode": Option(
+            "mode", None, Mode.ADAPTIVE, Mode, "adaptive scheme or the uniform LoSF baseline", True
+        )
+    }
+    for section, cls in _SECTIONS.items():
+        hints = get_type_hints(cls)
+        for f in fields(cls):
+            default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
+            out[f.name] = Option(
+                f.name, section, default, hints[f.name], f.metadata["help"], f.metadata["public"]
+            )
+    return out
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Every knob of :func:`pipeline.reconstruct.reconstruct`, frozen and valid.
+
+    Build one with the defaults (``ReconstructConfig()``), from flat options
+    (``ReconstructConfig.from_flat({"resolution": 128})``), or change one
+    (``cfg.replace(mode="baseline")``). Derived values are properties, so no
+    caller recomputes them with its own copy of a default.
+    """
+
+    mode: Mode = Mode.ADAPTIVE
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    radius: RadiusConfig = field(default_factory=RadiusConfig)
+    fill: FillConfig = field(default_factory=FillConfig)
+    extract: ExtractConfig = field(default_factory=ExtractConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mode", _enum(Mode, "mode", self.mode))
+
+    # -- derived values -------------------------------------------------------
+    @property
+    def resolution(self) -> int:
+        return self.sampling.resolution
+
+    @property
+    def r0(self) -> float:
+        """r0 at this config's resolution, unit-cube units."""
+        return self.radius.r0_at(self.sampling.resolution)
+
+    @property
+    def max_patch_radius(self) -> float:
+        """The largest patch radius any query may use (unit-cube units): what a
+        tile's overlap and the neighbour gathering must cover."""
+        if self.mode is Mode.BASELINE:
+            return self.r0
+        return self.r0 * self.radius.max_factor
+
+    # -- flat views -------------------------------------------------------------
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any] | None = None, **more: Any) -> ReconstructConfig:
+        """A config from flat option names (``OPTIONS``); ConfigError names an
+        unknown option or a bad value."""
+        merged = {**(values or {}), **more}
+        unknown = sorted(set(merged) - set(OPTIONS))
+        if unknown:
+            raise ConfigError(f"unknown option(s) {unknown}; known: {sorted(OPTIONS)}")
+        parts: dict[str, dict[str, Any]] = {name: {} for name in _SECTIONS}
+        top: dict[str, Any] = {}
+        for name, value in merged.items():
+            opt = OPTIONS[name]
+            (top if opt.section is None else parts[opt.section])[name] = value
+        try:
+            return cls(**top, **{s: _SECTIONS[s](**kw) for s, kw in parts.items()})
+        except TypeError as exc:  # a wrong type deep in a comparison
+            raise ConfigError(f"bad option value: {exc}") from None
+
+    def replace(self, **flat: Any) -> ReconstructConfig:
+        """A copy with some flat options changed (validated again)."""
+        by_section: dict[str, dict[str, Any]] = {}
+        top: dict[str, Any] = {}
+        for name, value in flat.items():
+            if name not in OPTIONS:
+                raise ConfigError(f"unknown option {name!r}; known: {sorted(OPTIONS)}")
+            s = OPTIONS[name].section
+            (top if s is None else by_section.setdefault(s, {}))[name] = value
+        sections = {s: replace(getattr(self, s), **kw) for s, kw in by_section.items()}
+        return replace(self, **top, **sections)
+
+    def to_flat(self) -> dict[str, Any]:
+        """Flat option name -> JSON-ready value (the report's ``options``)."""
+        out: dict[str, Any] = {}
+        for name, opt in OPTIONS.items():
+            v = self.mode if opt.section is None else getattr(getattr(self, opt.section), name)
+            if isinstance(v, StrEnum):
+                v = v.value
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[name] = v
+        return out
+
+
+#: Flat option name -> :class:`Option`, in a stable order (CLI, schema, report).
+OPTIONS: dict[str, Option] = _options()
