@@ -19,6 +19,7 @@ ARG TORCH_INDEX_URL=""
 # dependencies first (cached layer), then the code
 COPY pyproject.toml README.md ./
 COPY pipeline ./pipeline
+COPY core ./core
 COPY service ./service
 COPY worker ./worker
 RUN pip install ${TORCH_INDEX_URL:+--extra-index-url ${TORCH_INDEX_URL}} ".[service]"

@@ -20,8 +20,8 @@ import secrets
 import sys
 import time
 
-from .jobs import check_tenant, now_iso
-from .storage import NotFound, Storage
+from core.jobs import check_tenant, now_iso
+from core.storage import NotFound, Storage
 
 REGISTRY_KEY = "_system/api-keys.json"
 
@@ -85,8 +85,8 @@ class KeyRegistry:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .config import get_settings
-    from .storage import make_storage
+    from core.config import get_settings
+    from core.storage import make_storage
 
     parser = argparse.ArgumentParser(
         prog="python -m service.keys", description=__doc__.split("\n")[0]

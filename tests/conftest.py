@@ -183,7 +183,7 @@ def other_client(api_url, api_keys):
 @pytest.fixture(scope="session")
 def service_storage(service_env):
     """The S3 bucket the API and worker use, for tests that inspect objects directly."""
-    from service.storage import S3Storage
+    from core.storage import S3Storage
 
     return S3Storage(
         bucket=service_env["GEOLA_S3_BUCKET"],

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from service.jobs import TERMINAL, JobRecord, JobStore
+from core.jobs import TERMINAL, JobRecord, JobStore
 
 log = logging.getLogger("geola.worker")
 

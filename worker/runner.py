@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.jobs import TERMINAL, Artifact, JobRecord, JobStore, now_iso
+from core.jobs import TERMINAL, Artifact, JobRecord, JobStore, now_iso
 
 log = logging.getLogger("geola.worker")
 

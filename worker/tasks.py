@@ -9,12 +9,13 @@ import socket
 
 from celery.signals import worker_ready, worker_shutdown
 
-from service.config import get_settings
-from service.jobs import JobStore
-from service.live import Live
-from service.storage import TransientStorageError, make_storage
+from core.config import get_settings
+from core.jobs import JobStore
+from core.live import Live
+from core.storage import TransientStorageError, make_storage
+from core.tasks import TASK_RECONSTRUCT, TASK_RECOVER, send_reconstruct
 
-from .app import TASK_RECONSTRUCT, TASK_RECOVER, celery_app
+from .app import celery_app
 from .recovery import Reaper, recover_orphans
 from .runner import run_job
 
@@ -33,7 +34,7 @@ def resources() -> tuple[JobStore, Live]:
 
 
 def enqueue(tenant: str, job_id: str) -> None:
-    celery_app.send_task(TASK_RECONSTRUCT, args=[tenant, job_id], queue=_settings.queue_gpu)
+    send_reconstruct(celery_app, _settings, tenant, job_id)
 
 
 @celery_app.task(
@@ -67,7 +68,7 @@ def reconstruct_job(self, tenant: str, job_id: str) -> str:
 
 def _give_up(store: JobStore, live: Live, tenant: str, job_id: str, exc: Exception) -> None:
     """Out of retries: fail the job (else the reaper would requeue it for ever)."""
-    from service.jobs import now_iso
+    from core.jobs import now_iso
 
     def change(r):
         r.state, r.error, r.finished_at = "failed", f"storage unavailable: {exc}", now_iso()

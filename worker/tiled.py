@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from core.tasks import TASK_MERGE, TASK_TILE, send_merge, send_tile
 from pipeline.tiling.run import PipelineTile, TileError, TileResult, reconstruct_tile
 from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
@@ -36,9 +37,6 @@ from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 from .runner import finish_job
 
 log = logging.getLogger("geola.worker.tiled")
-
-TASK_TILE = "geola.tiled.tile"
-TASK_MERGE = "geola.tiled.merge"
 
 Enqueue = Callable[..., None]
 
@@ -86,7 +84,7 @@ def fan_out(
     ``enqueue_tile(tenant, job_id, tile_name)`` sends the task (Celery in
     production, a direct call in tests).
     """
-    from service.jobs import now_iso
+    from core.jobs import now_iso
 
     rec = store.get(tenant, job_id)
     if rec is None:
@@ -204,9 +202,9 @@ def _options(rec: Any, settings: Any) -> Any:
 def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any) -> str:
     """The chord callback: merge the tile meshes, store mesh(es), report and
     optional per-tile meshes, and mark the job succeeded."""
+    from core.jobs import Artifact, now_iso
     from pipeline.meshio import save_mesh
     from pipeline.tiling.run import merge_tile_results, write_tile_meshes
-    from service.jobs import Artifact, now_iso
 
     rec = store.get(tenant, job_id)
     if rec is None or rec.state in ("succeeded", "failed", "cancelled"):
@@ -297,10 +295,10 @@ _clients: dict[int, tuple[Any, Any, Any]] = {}
 def _resources() -> tuple[Any, Any, Any]:
     import os
 
-    from service.config import get_settings
-    from service.jobs import JobStore
-    from service.live import Live
-    from service.storage import make_storage
+    from core.config import get_settings
+    from core.jobs import JobStore
+    from core.live import Live
+    from core.storage import make_storage
 
     pid = os.getpid()
     if pid not in _clients:
@@ -312,12 +310,12 @@ def _resources() -> tuple[Any, Any, Any]:
 
 def _send_tile(tenant: str, job_id: str, name: str) -> None:
     settings, _, _ = _resources()
-    celery_app.send_task(TASK_TILE, args=[tenant, job_id, name], queue=settings.queue_gpu)
+    send_tile(celery_app, settings, tenant, job_id, name)
 
 
 def _send_merge(tenant: str, job_id: str) -> None:
     settings, _, _ = _resources()
-    celery_app.send_task(TASK_MERGE, args=[tenant, job_id], queue=settings.queue_cpu)
+    send_merge(celery_app, settings, tenant, job_id)
 
 
 def start_tiled(tenant: str, job_id: str) -> str:

@@ -1,27 +1,24 @@
-"""``geola serve``: the whole service stack on this machine, for trying it without docker.
+"""``geola serve``: start the local service stack (API, worker, Redis/S3 if absent).
 
-Starts what is missing (Redis, and SeaweedFS when the S3 backend is asked for
-without an endpoint), one Celery worker per GPU (CUDA_VISIBLE_DEVICES) or one
-CPU worker, and the API; prints the URL and an API key; stops everything it
-started on Ctrl-C or SIGTERM.
+Only the sub-command's flags live here; the stack runner is the service's
+(:mod:`service.serve`), imported when the command runs, so the library does not
+depend on the service and ``geola --help`` works without the service extra.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import secrets
-import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
+
+DESCRIPTION = (
+    "Starts what is missing (Redis, and SeaweedFS when the S3 backend is asked for without "
+    "an endpoint), one Celery worker per GPU (CUDA_VISIBLE_DEVICES) or one CPU worker, and "
+    "the API; prints the URL and an API key; stops everything it started on Ctrl-C or SIGTERM."
+)
 
 
 def add_parser(subparsers, summary: str) -> None:
-    p = subparsers.add_parser("serve", help=summary, description=__doc__)
+    p = subparsers.add_parser("serve", help=summary, description=DESCRIPTION)
     p.add_argument("--host", default="127.0.0.1", help="API bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="API port (default 8000)")
     p.add_argument(
@@ -54,154 +51,7 @@ def add_parser(subparsers, summary: str) -> None:
     p.set_defaults(func=run)
 
 
-def _gpus() -> list[str]:
-    """GPU indices from nvidia-smi (CUDA is never touched here: workers fork later)."""
-    if os.environ.get("CUDA_VISIBLE_DEVICES") == "":
-        return []
-    exe = shutil.which("nvidia-smi")
-    if not exe:
-        return []
-    try:
-        out = subprocess.run([exe, "-L"], capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        return []
-    return [str(i) for i, line in enumerate(out.splitlines()) if line.startswith("GPU ")]
-
-
-def _seaweed_credentials(folder: Path) -> tuple[str, str]:
-    """Keys kept beside the SeaweedFS data so a restart reuses the same identity."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "credentials.json"
-    if path.exists():
-        c = json.loads(path.read_text())
-    else:
-        c = {"access_key": "geola" + secrets.token_hex(4), "secret_key": secrets.token_hex(20)}
-        path.write_text(json.dumps(c))
-        path.chmod(0o600)
-    return c["access_key"], c["secret_key"]
-
-
 def run(args: argparse.Namespace) -> int:
-    import httpx
+    from service.serve import run as serve
 
-    from service import stack
-
-    data = args.data_dir.resolve()
-    logs = data / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    env: dict[str, str] = {}
-    if args.storage:
-        env["GEOLA_STORAGE_BACKEND"] = args.storage
-    if args.redis_url:
-        env["GEOLA_REDIS_URL"] = args.redis_url
-    os.environ.update(env)
-
-    from service.config import get_settings
-
-    get_settings.cache_clear()
-    settings = get_settings()
-    started: list = []  # what we started, stopped in reverse order
-
-    def shutdown(*_a) -> None:
-        for item in reversed(started):
-            try:
-                item.stop() if hasattr(item, "stop") else stack.stop(item)
-            except Exception as exc:  # keep stopping the rest
-                print(f"geola serve: stopping {item}: {exc}", file=sys.stderr)
-        started.clear()
-
-    signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        redis_proc = stack.ensure_redis(settings.redis_url, log=logs / "redis.log")
-        if redis_proc is not None:
-            started.append(redis_proc)
-            print(f"started redis-server for {settings.redis_url}")
-        if settings.storage_backend == "local":
-            if "GEOLA_STORAGE_DIR" not in os.environ:
-                env["GEOLA_STORAGE_DIR"] = str(data / "storage")
-        elif not settings.s3_endpoint_url:
-            ak, sk = _seaweed_credentials(data / "seaweed")
-            sw = stack.start_seaweed(
-                data / "seaweed", access_key=ak, secret_key=sk, log=logs / "seaweed.log"
-            )
-            started.append(sw)
-            env.update(
-                GEOLA_S3_ENDPOINT_URL=sw.endpoint, GEOLA_S3_ACCESS_KEY=ak, GEOLA_S3_SECRET_KEY=sk
-            )
-            print(f"started SeaweedFS: S3 at {sw.endpoint} (data in {data / 'seaweed'})")
-        os.environ.update(env)
-        get_settings.cache_clear()
-        settings = get_settings()
-
-        key = _ensure_key(settings, args.tenant)
-
-        queues = [settings.queue_gpu, settings.queue_cpu]
-        gpus = _gpus() if args.workers == "auto" else []
-        n_cpu = (0 if gpus else 1) if args.workers == "auto" else int(args.workers)
-        for i, gpu in enumerate(gpus):
-            started.append(
-                stack.start_worker(
-                    env, queues=queues if i == 0 else [settings.queue_gpu], name=f"gpu{gpu}@%h",
-                    log=logs / f"worker-gpu{gpu}.log",
-                    extra_env={"CUDA_VISIBLE_DEVICES": gpu, "GEOLA_DEVICE": "cuda"},
-                )
-            )  # fmt: skip
-        for i in range(n_cpu):
-            started.append(
-                stack.start_worker(
-                    env, queues=queues, name=f"cpu{i}@%h", log=logs / f"worker-cpu{i}.log",
-                    extra_env={"CUDA_VISIBLE_DEVICES": "", "GEOLA_DEVICE": "cpu"},
-                )
-            )  # fmt: skip
-        n_workers = len(gpus) + n_cpu
-        started.append(stack.start_api(env, host=args.host, port=args.port, log=logs / "api.log"))
-        url = f"http://{args.host}:{args.port}"
-        kinds = f"{len(gpus)} GPU + {n_cpu} CPU" if gpus else f"{n_cpu} CPU"
-        print(f"API: {url}  (docs {url}/docs)   workers: {kinds}   logs: {logs}")
-        if key:
-            print(f"API key for tenant {args.tenant!r} (shown once): {key}")
-        if args.check:
-            deadline = time.monotonic() + 120
-            body: dict = {}
-            while time.monotonic() < deadline:
-                try:
-                    body = httpx.get(url + "/readyz", timeout=10).json()
-                    if body.get("status") == "ready" and body["workers"]["count"] >= min(
-                        1, n_workers
-                    ):
-                        break
-                except httpx.HTTPError:
-                    pass
-                time.sleep(1)
-            print(json.dumps(body))
-            return 0 if body.get("status") == "ready" else 1
-        print("Ctrl-C stops everything started here.")
-        while True:
-            for proc in started:
-                p = getattr(proc, "proc", proc)
-                if p.poll() is not None:
-                    print(f"geola serve: {p.args[:4]} exited with {p.returncode}", file=sys.stderr)
-                    return 1
-            time.sleep(1)
-    except KeyboardInterrupt:
-        return 0
-    finally:
-        shutdown()
-
-
-def _interrupt(*_args) -> None:
-    """SIGTERM stops the stack like Ctrl-C does."""
-    raise KeyboardInterrupt
-
-
-def _ensure_key(settings, tenant: str) -> str | None:
-    """A new key for ``tenant`` when neither the settings nor the registry hold any."""
-    from service.keys import KeyRegistry
-    from service.storage import make_storage
-
-    if settings.api_keys:
-        return None
-    reg = KeyRegistry(make_storage(settings), {})
-    if reg.entries():
-        return None
-    return reg.create(tenant, label="geola serve")
+    return serve(args)

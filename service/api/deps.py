@@ -8,11 +8,13 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, Security
 from fastapi.security import APIKeyHeader
 
-from ..config import Settings
-from ..jobs import JobStore
+from core.config import Settings
+from core.jobs import JobStore
+from core.live import Live
+from core.storage import Storage
+from core.tasks import send_reconstruct
+
 from ..keys import KeyRegistry
-from ..live import Live
-from ..storage import Storage
 
 
 @dataclass
@@ -27,12 +29,8 @@ class Services:
     celery: object  # celery.Celery, used to send tasks only
 
     def enqueue(self, tenant: str, job_id: str) -> None:
-        from worker.app import TASK_RECONSTRUCT
-
         self.live.track_active(job_id, tenant)
-        self.celery.send_task(
-            TASK_RECONSTRUCT, args=[tenant, job_id], queue=self.settings.queue_gpu
-        )
+        send_reconstruct(self.celery, self.settings, tenant, job_id)
 
 
 def get_services(request: Request) -> Services:

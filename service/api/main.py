@@ -6,18 +6,18 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from ..config import Settings, get_settings
-from ..jobs import JobStore
+from core.config import Settings, get_settings
+from core.jobs import JobStore
+from core.live import Live
+from core.storage import make_storage
+from core.tasks import make_celery
+
 from ..keys import KeyRegistry
-from ..live import Live
-from ..storage import make_storage
 from .deps import Services
 from .routes import downloads, health, jobs, uploads
 
 
 def make_services(settings: Settings) -> Services:
-    from worker.app import make_celery
-
     storage = make_storage(settings)
     live = Live.from_settings(settings)
     return Services(

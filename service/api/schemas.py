@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from ..jobs import JobRecord
+from core.jobs import JobRecord
 
 MeshFormat = Literal["ply", "obj", "glb"]
 

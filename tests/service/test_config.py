@@ -8,7 +8,7 @@ import json
 import pytest
 from pydantic import ValidationError
 
-from service.config import Settings
+from core.config import Settings
 
 
 def test_api_keys_from_env_json(monkeypatch):

@@ -13,7 +13,7 @@ import re
 import pytest
 import yaml
 
-from service.config import Settings
+from core.config import Settings
 from tests.paths import REPO
 
 

@@ -8,9 +8,9 @@ import time
 import pytest
 import redis
 
-from service.jobs import InputFile, JobRecord, JobStore, new_job_id, valid_job_id
-from service.live import Live
-from service.storage import LocalStorage
+from core.jobs import InputFile, JobRecord, JobStore, new_job_id, valid_job_id
+from core.live import Live
+from core.storage import LocalStorage
 
 
 @pytest.fixture

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import hashlib
 
+from core.storage import LocalStorage
 from service.keys import REGISTRY_KEY, KeyRegistry, hash_key
-from service.storage import LocalStorage
 
 
 def test_seeded_and_created_keys(tmp_path):

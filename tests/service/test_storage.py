@@ -7,8 +7,8 @@ import secrets
 import httpx
 import pytest
 
+from core.storage import LocalStorage, NotFound, S3Storage, StorageError, TransientStorageError
 from service.stack import free_port
-from service.storage import LocalStorage, NotFound, S3Storage, StorageError, TransientStorageError
 
 
 @pytest.fixture(params=["local", "s3"])

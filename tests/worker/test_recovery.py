@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import redis
 
-from service.jobs import InputFile, JobRecord, JobStore, new_job_id
-from service.live import Live
-from service.storage import LocalStorage
+from core.jobs import InputFile, JobRecord, JobStore, new_job_id
+from core.live import Live
+from core.storage import LocalStorage
 from worker.recovery import recover_orphans
 
 

@@ -9,10 +9,10 @@ import time
 import pytest
 import redis
 
-from service.config import Settings
-from service.jobs import InputFile, JobRecord, JobStore, new_job_id
-from service.live import Live
-from service.storage import LocalStorage
+from core.config import Settings
+from core.jobs import InputFile, JobRecord, JobStore, new_job_id
+from core.live import Live
+from core.storage import LocalStorage
 from tests.paths import SCANS
 from worker.runner import run_job
 

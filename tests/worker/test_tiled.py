@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import redis
 
-from service.config import Settings
-from service.jobs import InputFile, JobRecord, JobStore, new_job_id
-from service.live import Live
-from service.storage import LocalStorage
+from core.config import Settings
+from core.jobs import InputFile, JobRecord, JobStore, new_job_id
+from core.live import Live
+from core.storage import LocalStorage
 from tests.pipeline.tiling.surfaces import Failing, LatticeMC, tilted_plane
 from worker.tiled import fan_out, merge_job, run_tile
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from fastapi import HTTPException
 
-from ...jobs import MESH_FORMATS, TERMINAL, InputFile, JobRecord
+from core.jobs import MESH_FORMATS, TERMINAL, InputFile, JobRecord
+
 from ..deps import Services
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")

@@ -8,8 +8,9 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import StreamingResponse
 from zipstream import ZipStream
 
-from ...jobs import JobRecord
-from ...storage import Storage
+from core.jobs import JobRecord
+from core.storage import Storage
+
 from ..deps import ServicesDep, TenantDep
 from ..schemas import DownloadRequest
 

@@ -9,7 +9,8 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, RedirectResponse, Response, StreamingResponse
 
-from ...jobs import TERMINAL, InputFile, JobRecord, new_job_id
+from core.jobs import TERMINAL, InputFile, JobRecord, new_job_id
+
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
 from ...validation import InvalidUpload, validate_mesh, validate_scan
 from ..deps import Services, ServicesDep, TenantDep
@@ -168,7 +169,7 @@ def _save_and_enqueue(services: Services, rec: JobRecord) -> None:
     try:
         services.enqueue(rec.tenant, rec.id)
     except Exception as exc:
-        from ...jobs import now_iso
+        from core.jobs import now_iso
 
         rec.state, rec.error, rec.finished_at = (
             "failed",
@@ -305,7 +306,7 @@ def cancel_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPubl
         if r.state == "queued":
             r.state, r.stage = "cancelled", "cancelled"
             r.error = "cancelled before it started"
-            from ...jobs import now_iso
+            from core.jobs import now_iso
 
             r.finished_at = now_iso()
         return r

@@ -12,8 +12,9 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from ...jobs import InputFile, new_job_id, now_iso, valid_job_id
-from ...storage import NotFound
+from core.jobs import InputFile, new_job_id, now_iso, valid_job_id
+from core.storage import NotFound
+
 from ...validation import InvalidUpload, validate_scan
 from ..deps import Services, ServicesDep, TenantDep
 from ..schemas import UploadCreate, UploadCreated, UploadPart
