@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
+from pipeline.meshio import READABLE_MESH_SUFFIXES
 
 
 class InvalidUpload(ValueError):
@@ -54,8 +54,8 @@ def validate_mesh(path: str | Path, *, filename: str, size: int) -> int:
     if size == 0:
         raise InvalidUpload(f"{filename}: the GT mesh file is empty")
     suffix = Path(filename).suffix.lower()
-    if suffix not in MESH_SUFFIXES:
-        raise InvalidUpload(f"{filename}: GT mesh must be one of {', '.join(MESH_SUFFIXES)}")
+    if suffix not in READABLE_MESH_SUFFIXES:
+        raise InvalidUpload(f"{filename}: GT mesh must be one of {', '.join(READABLE_MESH_SUFFIXES)}")
     try:
         mesh = trimesh.load(path, file_type=suffix.lstrip("."), force="mesh", process=False)
     except Exception as exc:
