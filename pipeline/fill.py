@@ -32,9 +32,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .config import FillRule
+
 __all__ = ["FILL_RULES", "fill_grid", "scatter_values"]
 
-FILL_RULES = ("paper", "kink")
+#: The rule names (:class:`pipeline.config.FillRule` owns them).
+FILL_RULES = tuple(r.value for r in FillRule)
 
 
 def scatter_values(

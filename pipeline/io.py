@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PointCloud", "PointCloudError", "read_points", "sniff_format", "FORMATS"]
+__all__ = ["PointCloud", "PointCloudError", "read_points", "sniff_file", "sniff_format", "FORMATS"]
 
 #: Formats ``read_points`` understands (the ``PointCloud.format`` values).
 FORMATS = ("ply", "xyz", "npy", "pcd", "las", "laz", "e57", "kitti-bin")
@@ -131,6 +131,29 @@ def sniff_format(head: bytes, name: str | None = None) -> str | None:
     return None
 
 
+def sniff_file(path: str | os.PathLike) -> str:
+    """The format of a file from its first bytes (:func:`sniff_format`): the one
+    format check of every reader, whole-cloud or chunked (``pipeline.tiling``).
+
+    Raises
+    ------
+    PointCloudError
+        The file is missing, empty, or of no known format (the message says why).
+    """
+    path = Path(path)
+    name = path.name
+    if not path.is_file():
+        raise PointCloudError(f"{name}: no such file")
+    if path.stat().st_size == 0:
+        raise PointCloudError(f"{name}: the file is empty")
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+    fmt = sniff_format(head, name)
+    if fmt is None:
+        raise PointCloudError(f"{name}: {_why_unknown(head, name)}")
+    return fmt
+
+
 def read_points(path: str | os.PathLike) -> PointCloud:
     """Read a point-cloud file into a cleaned :class:`PointCloud`.
 
@@ -153,16 +176,7 @@ def read_points(path: str | os.PathLike) -> PointCloud:
     """
     path = Path(path)
     name = path.name
-    if not path.is_file():
-        raise PointCloudError(f"{name}: no such file")
-    size = path.stat().st_size
-    if size == 0:
-        raise PointCloudError(f"{name}: the file is empty")
-    with open(path, "rb") as fh:
-        head = fh.read(512)
-    fmt = sniff_format(head, name)
-    if fmt is None:
-        raise PointCloudError(f"{name}: {_why_unknown(head, name)}")
+    fmt = sniff_file(path)
     try:
         raw = _READERS[fmt](path)
     except PointCloudError:

@@ -14,9 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["save_mesh", "MESH_SUFFIXES"]
+__all__ = ["save_mesh", "MESH_FORMATS", "MESH_SUFFIXES", "READABLE_MESH_SUFFIXES"]
 
-MESH_SUFFIXES = (".ply", ".obj", ".glb")
+#: Mesh formats we write (CLI output, the service's ``formats``), and their suffixes.
+MESH_FORMATS = ("ply", "obj", "glb")
+MESH_SUFFIXES = tuple(f".{f}" for f in MESH_FORMATS)
+#: Mesh files we read (GT meshes: CLI ``--gt``, evaluation suites, the service's
+#: ``gt_mesh`` upload): what :func:`pipeline.metrics.load_gt` (trimesh) loads.
+READABLE_MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
 
 
 def save_mesh(vertices: np.ndarray, faces: np.ndarray, path: str | os.PathLike) -> None:

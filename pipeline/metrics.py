@@ -359,3 +359,28 @@ def points_to_mesh_distance(
         "max": float(best.max()),
         "n": len(p),
     }
+
+
+def load_gt_frame(path: str | Path) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """A GT mesh normalised as EVAL.md says, with its input-frame -> GT-frame
+    transform; ValueError naming the file when it cannot be read (an option
+    error to the caller, raised before any work)."""
+    try:
+        return normalise_gt(load_gt(path))
+    except Exception as exc:  # any loader failure: a bad GT file
+        raise ValueError(f"{Path(path).name}: cannot read the GT mesh ({exc})") from exc
+
+
+def gt_metrics(
+    vertices: np.ndarray, faces: np.ndarray, gt_mesh: trimesh.Trimesh, transform: np.ndarray
+) -> dict:
+    """CD/F1/NC (EVAL.md) of a mesh given in the GT file's (= input's) frame.
+
+    ``gt_mesh`` and ``transform`` are :func:`load_gt_frame`'s; the transform is
+    applied to ``vertices`` so both meshes are scored in the normalised frame.
+    """
+    from .jsonutil import jsonable
+
+    v = np.asarray(vertices, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    recon = trimesh.Trimesh(v, faces, process=False)
+    return jsonable(mesh_metrics(recon, gt_mesh))

@@ -31,10 +31,8 @@ from scipy.spatial import cKDTree
 
 from .curvature import surface_variation
 
-__all__ = ["OutlierResult", "find_outliers", "MODES"]
+__all__ = ["OutlierResult", "find_outliers"]
 
-#: Values of ``ReconstructOptions.outliers``.
-MODES = ("auto", "off")
 _CHUNK = 65536
 
 

@@ -22,6 +22,8 @@ from itertools import product
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .config import check_resolution
+
 __all__ = [
     "Grid",
     "Neighbours",
@@ -35,6 +37,13 @@ __all__ = [
 _CHUNK = 32768
 #: Cap of the first kNN pass; lists that fill it are searched again with the full cap.
 _FIRST_K = 64
+
+
+def grid_margin(resolution: int) -> float:
+    """Room around the unit cube, unit-cube units: 0.02 * 256 / resolution, i.e.
+    the same 5 voxels at every resolution (LoSF's [-0.52, 0.52]^3 at 256). The
+    tiler lays its tiles with the same margin."""
+    return 0.02 * 256.0 / check_resolution(resolution)
 
 
 @dataclass(frozen=True)
@@ -60,10 +69,9 @@ class Grid:
         ``margin`` defaults to 0.02 * 256 / resolution, i.e. the same number of
         voxels (5) of room around the unit cube at every resolution.
         """
-        if int(resolution) != resolution or resolution < 8 or resolution % 2:
-            raise ValueError(f"resolution must be an even integer >= 8, got {resolution!r}")
+        resolution = check_resolution(resolution)
         if margin is None:
-            margin = 0.02 * 256.0 / resolution
+            margin = grid_margin(resolution)
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
         return cls(n=int(resolution) - 1, lo=-0.5 - margin, hi=0.5 + margin)

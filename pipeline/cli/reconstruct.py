@@ -26,58 +26,89 @@ def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
         "input", help="point cloud: PLY, XYZ/TXT/CSV, NPY, PCD, LAS/LAZ, E57, KITTI .bin"
     )
     p.add_argument("-o", "--output", required=True, help="mesh file: .ply, .obj or .glb")
-    p.add_argument("--mode", choices=("adaptive", "baseline"), default="adaptive")
-    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:i]")
-    p.add_argument("--resolution", type=int, default=256, help="fine-grid resolution (even)")
-    p.add_argument("--weights", default=None, help="network weights (default: shipped)")
     p.add_argument("--gt", default=None, help="GT mesh in the input's frame: adds CD/F1/NC")
-    p.add_argument("--r0", type=float, default=None, help="base radius at resolution 256")
-    p.add_argument(
-        "--refine-threshold",
-        type=float,
-        default=None,
-        help="sigma above which a coarse query refines (negative: no refinement)",
-    )
-    p.add_argument("--iso", type=float, default=None, help="extraction iso-value in grid spacings")
-    p.add_argument("--no-cut", action="store_true", help="skip the min-cut to one layer")
-    p.add_argument(
-        "--fill",
-        choices=("paper", "kink"),
-        default=None,
-        help="rule for the unevaluated fine sites (adaptive): kink-aware or the paper's means",
-    )
-    p.add_argument(
-        "--outliers",
-        choices=("auto", "off"),
-        default="auto",
-        help="drop stray points before patching (auto, the default) or keep them all (off)",
-    )
+    add_config_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_tiling_arguments(p)
     p.set_defaults(func=run)
     return p
 
 
-def _options(args: argparse.Namespace) -> Any:
-    from pipeline.reconstruct import ReconstructOptions
+#: Default of every config flag: "not given", so the config's own default applies.
+_UNSET: Any = argparse.SUPPRESS
 
-    o = ReconstructOptions(
-        mode=args.mode,
-        resolution=args.resolution,
-        device=args.device,
-        weights=args.weights,
-        iso=args.iso,
-        cut=not args.no_cut,
-        outliers=args.outliers,
-    )
-    if args.fill is not None:
-        o.fill = args.fill
-    if args.r0 is not None:
-        o.r0 = args.r0
-    if args.refine_threshold is not None:
-        o.refine_threshold = None if args.refine_threshold < 0 else args.refine_threshold
-    o.validate()
-    return o
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """One flag per option of :data:`pipeline.config.OPTIONS` (``--s-max`` for
+    ``s_max``), defaults and help from the config, so a new option is a flag
+    without touching this file. Flags left out keep the config's default."""
+    from enum import Enum
+    from typing import get_args
+
+    from pipeline.config import OPTIONS
+
+    g = p.add_argument_group("reconstruction options (defaults: pipeline/config.py)")
+    for opt in OPTIONS.values():
+        flag = "--" + opt.name.replace("_", "-")
+        shown = opt.default.value if isinstance(opt.default, Enum) else opt.default
+        help_ = f"{opt.help} (default: {shown})".replace("%", "%%")
+        kinds = [t for t in get_args(opt.type) if t is not type(None)] or [opt.type]
+        kind = kinds[0]
+        if kind is bool:  # cut: on by default, --no-cut turns it off
+            g.add_argument(
+                "--no-" + opt.name.replace("_", "-"),
+                dest=opt.name,
+                action="store_const",
+                const=False,
+                default=_UNSET,
+                help=f"turn off: {opt.help}".replace("%", "%%"),
+            )
+        elif isinstance(kind, type) and issubclass(kind, Enum):
+            g.add_argument(
+                flag, dest=opt.name, choices=[m.value for m in kind], help=help_, default=_UNSET
+            )
+        elif kind is tuple or getattr(kind, "__origin__", None) is tuple:
+            g.add_argument(
+                flag,
+                dest=opt.name,
+                type=float,
+                nargs=len(get_args(kind)),
+                help=help_,
+                default=_UNSET,
+            )
+        elif type(None) in get_args(opt.type):
+            g.add_argument(
+                flag,
+                dest=opt.name,
+                type=_optional(kind),
+                help=help_ + "; none: off",
+                default=_UNSET,
+            )
+        else:
+            g.add_argument(flag, dest=opt.name, type=kind, help=help_, default=_UNSET)
+
+
+def _optional(kind: type) -> Any:
+    """A parser for an optional option: 'none' (or a negative number, as
+    ``--refine-threshold -1`` always meant) is None."""
+
+    def parse(text: str) -> Any:
+        if text.strip().lower() in ("none", "off"):
+            return None
+        value = kind(text)
+        return None if isinstance(value, int | float) and value < 0 else value
+
+    return parse
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`ReconstructConfig` of parsed flags (ConfigError on a bad one)."""
+    from pipeline.config import OPTIONS, ReconstructConfig
+
+    given = {n: getattr(args, n) for n in OPTIONS if getattr(args, n, _UNSET) is not _UNSET}
+    if isinstance(given.get("sigma_percentiles"), list):
+        given["sigma_percentiles"] = tuple(given["sigma_percentiles"])
+    return ReconstructConfig.from_flat(given)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if args.gt is not None and not Path(args.gt).is_file():
         return _fail(f"{args.gt}: no such GT mesh", 2)
     try:
-        options = _options(args)
+        options = config_from_args(args)
     except ValueError as exc:
         return _fail(str(exc), 2)
     bar = None if args.quiet else _bar()

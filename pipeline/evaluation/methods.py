@@ -32,11 +32,12 @@ def run_ours(
     points: np.ndarray, *, mode: str, resolution: int, device: str = "auto", **options
 ) -> MethodRun:
     """Reconstruct with ``pipeline.reconstruct`` (mode "adaptive" or "baseline")."""
+    from pipeline.config import ReconstructConfig
     from pipeline.io import PointCloud
-    from pipeline.reconstruct import ReconstructOptions, reconstruct
+    from pipeline.reconstruct import reconstruct
 
     cloud = PointCloud.from_array(points, source="eval-input")
-    opts = ReconstructOptions(mode=mode, resolution=resolution, device=device, **options)
+    opts = ReconstructConfig.from_flat(mode=mode, resolution=resolution, device=device, **options)
     t0 = time.perf_counter()
     res = reconstruct(cloud, opts)
     wall = time.perf_counter() - t0

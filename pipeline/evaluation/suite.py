@@ -27,6 +27,7 @@ from pipeline.evaluation.report import (
     write_json,
 )
 from pipeline.evaluation.shapes import METHODS, SUITES, category_of
+from pipeline.meshio import READABLE_MESH_SUFFIXES
 from pipeline.metrics import (
     VARIANTS,
     load_gt,
@@ -36,8 +37,6 @@ from pipeline.metrics import (
     sample_input,
     sampling_floor,
 )
-
-MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
 
 
 @dataclass
@@ -80,7 +79,9 @@ class SuiteConfig:
 
 def find_shapes(meshes_dir: Path, shapes: Sequence[str] | None) -> list[Path]:
     """GT mesh files by stem (sorted); a requested stem that is missing is an error."""
-    files = sorted(p for p in Path(meshes_dir).iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    files = sorted(
+        p for p in Path(meshes_dir).iterdir() if p.suffix.lower() in READABLE_MESH_SUFFIXES
+    )
     if shapes is None:
         return files
     by_stem = {p.stem: p for p in files}
@@ -247,9 +248,10 @@ def _dump_partial(out: Path, cfg: SuiteConfig, records, floors, t_start, scans) 
 
 def run_scans(cfg: SuiteConfig, out: Path, *, log: Callable[[str], None] = print) -> list[dict]:
     """Ours (adaptive) on each real scan: stage times, mesh size, input->mesh distance."""
+    from pipeline.config import ReconstructConfig
     from pipeline.evaluation.render import render_panels
     from pipeline.io import read_points
-    from pipeline.reconstruct import ReconstructOptions, reconstruct
+    from pipeline.reconstruct import reconstruct
 
     rows = []
     for path in sorted(p for p in Path(cfg.scans_dir).iterdir() if p.is_file()):
@@ -262,7 +264,9 @@ def run_scans(cfg: SuiteConfig, out: Path, *, log: Callable[[str], None] = print
             t0 = time.perf_counter()
             res = reconstruct(
                 cloud,
-                ReconstructOptions(mode="adaptive", resolution=cfg.resolution, device=cfg.device),
+                ReconstructConfig.from_flat(
+                    mode="adaptive", resolution=cfg.resolution, device=cfg.device
+                ),
             )
             row["wall"] = time.perf_counter() - t0
             row["timings"] = res.report.get("timings", {})

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.device import resolve_device
 from pipeline.extract.cover import double_cover
 from pipeline.extract.cut import CutSettings, one_layer, peel_flaps
-from pipeline.extract.field import CallableField, cap_far_values, resolve_device
+from pipeline.extract.field import CallableField, cap_far_values
 from pipeline.extract.interpolate import GridField
 from pipeline.extract.optimise import ShrinkSchedule, shrink_cover
 from pipeline.extract.topology import (

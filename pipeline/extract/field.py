@@ -1,4 +1,4 @@
-"""Preparing the UDF for extraction: far-value capping, devices, a user-given field."""
+"""Preparing the UDF for extraction: far-value capping and a user-given field."""
 
 from __future__ import annotations
 
@@ -7,30 +7,6 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
-
-
-def resolve_device(device: str) -> torch.device:
-    """Map "auto" to CUDA when present, else CPU; check explicit names.
-
-    Raises
-    ------
-    ValueError
-        An unknown name, or "cuda" when no CUDA device is present.
-    """
-    if not isinstance(device, str):
-        raise ValueError(
-            f"device must be a string ('auto', 'cpu', 'cuda', 'cuda:N'), got {device!r}"
-        )
-    name = device.strip().lower()
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cpu":
-        return torch.device("cpu")
-    if name == "cuda" or name.startswith("cuda:"):
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {device!r} requested but CUDA is not available")
-        return torch.device(name)
-    raise ValueError(f"unknown device {device!r}: use 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
 
 def cap_far_values(vol: np.ndarray, *, cap: float, inplace: bool = False) -> np.ndarray:

@@ -36,23 +36,26 @@ def add_tiling_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_tiled(args: argparse.Namespace, options: Any, bar: Any = None) -> int:
+    # options: the ReconstructConfig of the flags (its resolution is one tile's grid)
     """Run :func:`reconstruct_tiled` for parsed reconstruct arguments; write the
     mesh and OUTPUT.json; return the exit code (0 done, 1 a tile or the merge
     failed, 2 bad input)."""
+    from pipeline.config import ConfigError, check_voxel
     from pipeline.io import PointCloudError
     from pipeline.meshio import save_mesh
     from pipeline.tiling.run import TileError, reconstruct_tiled
     from pipeline.tiling.sources import ScanSourceError
 
     out = Path(args.output)
-    if args.voxel < 0:
-        return _fail(f"--voxel must be >= 0, got {args.voxel}", 2, bar)
+    try:
+        voxel = None if args.voxel == 0 else check_voxel(args.voxel)
+    except ConfigError as exc:
+        return _fail(f"--voxel: {exc} (0: from the point spacing)", 2, bar)
     try:
         result = reconstruct_tiled(
             args.input,
-            voxel=args.voxel or None,
-            resolution=options.resolution,
-            options=options,
+            voxel=voxel,
+            config=options,
             workers=args.workers,
             tile_meshes=args.tile_meshes,
             progress=bar,

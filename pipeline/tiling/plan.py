@@ -29,9 +29,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-# Largest adaptive patch radius as a multiple of r0 (the r(sigma) schedule).
-MAX_RADIUS_FACTOR = 1.35
-DEFAULT_R0 = 0.018
+from pipeline.config import ReconstructConfig
+from pipeline.queries import grid_margin
 
 
 @dataclass(frozen=True)
@@ -194,43 +193,31 @@ def _assign(
     return np.concatenate(point_ids), np.concatenate(tile_ids)
 
 
-def overlap_voxels_for(
-    resolution: int,
-    *,
-    r0: float = DEFAULT_R0,
-    radius_factor: float = MAX_RADIUS_FACTOR,
-    extra_voxels: int = 2,
-) -> int:
+def overlap_voxels_for(config: ReconstructConfig, *, extra_voxels: int = 2) -> int:
     """Points overlap (voxels per side) so that every site of a core sees all
-    of its patch neighbours: twice the largest patch radius, converted from
-    the pipeline's unit-cube units to voxels, plus ``extra_voxels`` for the
-    extractor's smoothing near the seam.
+    of its patch neighbours: twice the largest patch radius of ``config``
+    (:attr:`ReconstructConfig.max_patch_radius`, so a changed r0 or s_max moves
+    the overlap with it), converted from unit-cube units to voxels, plus
+    ``extra_voxels`` for the extractor's smoothing near the seam.
     """
-    if resolution < 8 or resolution % 2:
-        raise ValueError(f"resolution must be an even integer >= 8, got {resolution}")
-    # r0 is stated at resolution 256 and scaled by 256 / R (pipeline.reconstruct)
-    radius = radius_factor * r0 * 256.0 / resolution
-    return int(math.ceil(2.0 * radius / grid_voxel_normalised(resolution))) + int(extra_voxels)
-
-
-def grid_margin_normalised(resolution: int) -> float:
-    """Margin of the pipeline's grid around the unit cube (:meth:`Grid.for_resolution`)."""
-    return 0.02 * 256.0 / resolution
+    radius = config.max_patch_radius
+    return int(math.ceil(2.0 * radius / grid_voxel_normalised(config.resolution))) + int(
+        extra_voxels
+    )
 
 
 def grid_voxel_normalised(resolution: int) -> float:
     """Site spacing of the pipeline's grid in unit-cube units."""
-    return (1.0 + 2.0 * grid_margin_normalised(resolution)) / (resolution - 2)
+    return (1.0 + 2.0 * grid_margin(resolution)) / (resolution - 2)
 
 
 def plan_tiles(
     bounds: np.ndarray,
     *,
     voxel: float,
-    resolution: int = 256,
+    config: ReconstructConfig | None = None,
     overlap_voxels: int | None = None,
     margin_voxels: int = 5,
-    r0: float = DEFAULT_R0,
 ) -> TilingPlan:
     """Lay tiles over a scan's bounding box.
 
@@ -240,15 +227,15 @@ def plan_tiles(
         Scan bounding box in input coordinates.
     voxel : float
         Target site spacing in input units (e.g. 0.01 for 1 cm).
-    resolution : int
-        The pipeline's ``resolution`` (even; R - 1 sites per axis per tile).
+    config : ReconstructConfig, optional
+        The tiles' configuration (default: the defaults): its ``resolution`` is
+        one tile's grid (R - 1 sites per axis) and its largest patch radius sets
+        the overlap.
     overlap_voxels : int, optional
         Points overlap per side; default from :func:`overlap_voxels_for`.
     margin_voxels : int
         Empty grid margin beyond the points box (the pipeline's own margin
         around the unit cube is about 5 voxels at every resolution).
-    r0 : float
-        The pipeline's base patch radius in its normalised units.
 
     Returns
     -------
@@ -261,9 +248,9 @@ def plan_tiles(
         raise ValueError(f"bounds must be a finite (2, 3) [min, max] box, got {b!r}")
     if not (voxel > 0 and math.isfinite(voxel)):
         raise ValueError(f"voxel must be a positive number, got {voxel!r}")
-    ov = overlap_voxels_for(resolution, r0=r0) if overlap_voxels is None else int(overlap_voxels)
-    if resolution < 8 or resolution % 2:
-        raise ValueError(f"resolution must be an even integer >= 8, got {resolution}")
+    cfg = config if config is not None else ReconstructConfig()
+    resolution = cfg.resolution
+    ov = overlap_voxels_for(cfg) if overlap_voxels is None else int(overlap_voxels)
     core_vox = resolution - 2 - 2 * (ov + int(margin_voxels))
     if ov < 0 or margin_voxels < 0 or core_vox <= 2 * ov:
         raise ValueError(

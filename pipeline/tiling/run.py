@@ -23,8 +23,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from pipeline.config import ReconstructConfig
+from pipeline.queries import grid_margin
 from pipeline.tiling.merge import MergedMesh, TileMesh, merge_tiles
-from pipeline.tiling.plan import Tile, TilingPlan, grid_margin_normalised
+from pipeline.tiling.plan import Tile, TilingPlan
 from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import TileManifest, tile_scan
 
@@ -65,7 +67,7 @@ class PipelineTile:
     or no surface yields an empty mesh (no surface there), not a failure.
     """
 
-    options: Any = None  # pipeline.reconstruct.ReconstructOptions
+    config: ReconstructConfig | None = None
     #: The scan's radius-schedule percentiles (manifest), shared by all tiles.
     sigma_percentiles: list[float] | None = None
 
@@ -73,10 +75,10 @@ class PipelineTile:
         import pipeline.reconstruct as rec
         from pipeline.io import PointCloud, PointCloudError
 
-        base = self.options if self.options is not None else rec.ReconstructOptions()
-        opts = dataclasses.replace(base, resolution=plan.resolution)
+        base = self.config if self.config is not None else ReconstructConfig()
+        opts = base.replace(resolution=plan.resolution)
         if self.sigma_percentiles is not None:
-            opts = dataclasses.replace(opts, sigma_percentiles=tuple(self.sigma_percentiles))
+            opts = opts.replace(sigma_percentiles=tuple(self.sigma_percentiles))
         unit = tile_unit_cube(tile, plan)
         cloud = PointCloud(
             points=np.asarray(points, dtype=np.float64) - tile.grid[0],
@@ -102,7 +104,7 @@ def tile_unit_cube(tile: Tile, plan: TilingPlan) -> Any:
     from pipeline.normalise import UnitCube
 
     extent = (plan.resolution - 2) * plan.voxel  # = tile grid edge
-    scale = (1.0 + 2.0 * grid_margin_normalised(plan.resolution)) / extent
+    scale = (1.0 + 2.0 * grid_margin(plan.resolution)) / extent
     return UnitCube(centre=np.full(3, extent / 2.0), scale=float(scale))
 
 
@@ -229,8 +231,7 @@ def reconstruct_tiled(
     path: str | Path,
     *,
     voxel: float | None = None,
-    resolution: int = 256,
-    options: Any = None,
+    config: ReconstructConfig | None = None,
     workers: int = 1,
     work_dir: str | Path | None = None,
     tile_meshes: str | Path | None = None,
@@ -248,10 +249,9 @@ def reconstruct_tiled(
         :mod:`pipeline.tiling.sources`).
     voxel : float, optional
         Target site spacing in input units (metres); None: from point spacing.
-    resolution : int
-        Grid sites per axis per tile.
-    options : ReconstructOptions, optional
-        Base options for every tile (``resolution`` is overridden).
+    config : ReconstructConfig, optional
+        Every tile's configuration: ``resolution`` is one tile's grid and the
+        largest patch radius (r0, s_max) sets the tiles' overlap.
     workers : int
         1: sequential in this process; N > 1: a pool of N processes (spawned,
         so no CUDA state is forked), each with ``cpu_count // N`` threads.
@@ -262,7 +262,7 @@ def reconstruct_tiled(
         Also write one PLY per tile (input coordinates, welded seams) plus
         ``tiles.json`` here, for outputs too big for one file.
     reconstructor : TileReconstructor, optional
-        Default :class:`PipelineTile` with ``options``.
+        Default :class:`PipelineTile` with ``config``.
     retries : int
         Extra attempts per failed tile before the job fails.
     progress : callable(stage, fraction), optional
@@ -288,13 +288,13 @@ def reconstruct_tiled(
             path,
             wd / "tiles",
             voxel=voxel,
-            resolution=resolution,
+            config=config,
             chunk_size=chunk_size,
             progress=lambda f: report_progress("tile", 0.1 * f),
         )
-        recon = reconstructor if reconstructor is not None else PipelineTile(options)
+        recon = reconstructor if reconstructor is not None else PipelineTile(config)
         if isinstance(recon, PipelineTile):
-            share_scan_schedule(manifest, options)
+            share_scan_schedule(manifest, config)
         t_tile = time.perf_counter()
         names = [e.name for e in manifest.tiles]
         results = _run_tiles(
@@ -313,14 +313,33 @@ def reconstruct_tiled(
             write_tile_meshes(manifest, merged, tile_meshes)
         t_end = time.perf_counter()
         report_progress("merge", 1.0)
-        report = {
-            "timings": {
-                "tile": t_tile - t0,
-                "reconstruct": t_rec - t_tile,
-                "merge": t_end - t_rec,
-                "total": t_end - t0,
-                "tiler": manifest.timings,
-            },
+        timings = {"tile": t_tile - t0, "reconstruct": t_rec - t_tile, "merge": t_end - t_rec}
+        report = tiled_report(manifest, results, merged, timings=timings, workers=workers)
+        return TiledResult(merged.vertices, merged.faces, report)
+    finally:
+        if own_dir:
+            shutil.rmtree(wd, ignore_errors=True)
+
+
+def tiled_report(
+    manifest: TileManifest,
+    results: list[TileResult],
+    merged: MergedMesh,
+    *,
+    timings: dict[str, float],
+    workers: int | str,
+) -> dict[str, Any]:
+    """The report of a tiled run, the one schema of the local run and the Celery
+    fan-out: ``timings`` {tile, reconstruct, merge, total, tiler}, ``plan``,
+    ``workers``, ``tiles`` (per tile: name, n_points, seconds, attempts,
+    report), ``merge`` (:class:`MergedMesh` info) and ``counts``."""
+    from pipeline.jsonutil import jsonable
+
+    t = {k: float(v) for k, v in timings.items()}
+    t.setdefault("total", sum(t.values()))
+    return jsonable(
+        {
+            "timings": {**t, "tiler": manifest.timings},
             "plan": manifest.plan.to_json(),
             "workers": workers,
             "tiles": [r.to_json() for r in results],
@@ -329,15 +348,12 @@ def reconstruct_tiled(
                 "points_read": manifest.n_read,
                 "points_dropped_nonfinite": manifest.n_nonfinite,
                 "tile_points": int(sum(e.n_points for e in manifest.tiles)),
-                "tiles": len(names),
+                "tiles": len(results),
                 "vertices": int(len(merged.vertices)),
                 "faces": int(len(merged.faces)),
             },
         }
-        return TiledResult(merged.vertices, merged.faces, report)
-    finally:
-        if own_dir:
-            shutil.rmtree(wd, ignore_errors=True)
+    )
 
 
 def _run_tiles(

@@ -10,10 +10,9 @@ tile populations, stored in the manifest and used by every tile.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
+from pipeline.config import Mode, ReconstructConfig
 from pipeline.tiling.tiler import TileManifest
 
 #: Tiles whose sigma is pooled (the cost is their patch-selection stage, once).
@@ -21,7 +20,10 @@ SAMPLE_TILES = 4
 
 
 def scan_sigma_percentiles(
-    manifest: TileManifest, options: Any = None, *, sample_tiles: int = SAMPLE_TILES
+    manifest: TileManifest,
+    config: ReconstructConfig | None = None,
+    *,
+    sample_tiles: int = SAMPLE_TILES,
 ) -> list[float] | None:
     """The p10/p40/p60/p90 of sigma over sample tiles of a scan (None: no tile has
     a query with enough points, or the mode is not adaptive).
@@ -29,22 +31,17 @@ def scan_sigma_percentiles(
     Parameters
     ----------
     manifest : TileManifest
-    options : ReconstructOptions, optional
-        The tiles' options (``resolution`` is the plan's).
+    config : ReconstructConfig, optional
+        The tiles' configuration (``resolution`` is the plan's).
     sample_tiles : int
         Tiles pooled: evenly spaced ranks of the tiles sorted by point count, so
         both the dense middle of a scan and its sparse edges count.
     """
-    import dataclasses
-
-    from pipeline.reconstruct import ReconstructOptions, coarse_sigma
+    from pipeline.planning import coarse_sigma
     from pipeline.tiling.run import tile_unit_cube
 
-    opts = dataclasses.replace(
-        options if options is not None else ReconstructOptions(),
-        resolution=manifest.plan.resolution,
-    )
-    if opts.mode != "adaptive" or not manifest.tiles:
+    opts = (config or ReconstructConfig()).replace(resolution=manifest.plan.resolution)
+    if opts.mode is not Mode.ADAPTIVE or not manifest.tiles:
         return None
     ranked = sorted(manifest.tiles, key=lambda e: -e.n_points)
     picks = np.unique(np.linspace(0, len(ranked) - 1, min(sample_tiles, len(ranked))).round())
@@ -60,14 +57,14 @@ def scan_sigma_percentiles(
     return [float(v) for v in np.percentile(sigma, [10, 40, 60, 90])]
 
 
-def share_scan_schedule(manifest: TileManifest, options: Any = None) -> float:
+def share_scan_schedule(manifest: TileManifest, config: ReconstructConfig | None = None) -> float:
     """Estimate the scan's schedule and store it in the manifest (saved), as every
     path does right after tiling (local run, Celery fan-out, benchmark); returns
     the seconds it took (also ``manifest.timings["schedule"]``)."""
     import time
 
     t0 = time.perf_counter()
-    manifest.sigma_percentiles = scan_sigma_percentiles(manifest, options)
+    manifest.sigma_percentiles = scan_sigma_percentiles(manifest, config)
     manifest.timings["schedule"] = time.perf_counter() - t0
     manifest.save()
     return manifest.timings["schedule"]

@@ -110,18 +110,21 @@ class ScanSource:
 
 
 def open_scan(path: str | Path) -> ScanSource:
-    """Open a scan for chunked reading, choosing the reader by suffix.
+    """Open a scan for chunked reading, choosing the reader by the file's bytes.
 
     Raises
     ------
     ScanSourceError
         If the file is missing or its layout is not a point array.
     """
+    from pipeline.io import PointCloudError, sniff_file
+
     p = Path(path)
-    if not p.is_file():
-        raise ScanSourceError(f"{p}: no such file")
-    suffix = p.suffix.lower()
-    if suffix in (".las", ".laz"):
+    try:
+        fmt = sniff_file(p)  # by bytes, as read_points does: a suffix can lie
+    except PointCloudError as exc:
+        raise ScanSourceError(str(exc)) from None
+    if fmt in ("las", "laz"):
         import laspy
 
         try:
@@ -129,8 +132,8 @@ def open_scan(path: str | Path) -> ScanSource:
                 n = int(reader.header.point_count)
         except Exception as exc:  # laspy raises several types for bad files
             raise ScanSourceError(f"{p.name}: not a readable LAS/LAZ file ({exc})") from exc
-        return ScanSource(path=p, format=suffix[1:], n_points=n, streamed=True)
-    if suffix == ".npy":
+        return ScanSource(path=p, format=fmt, n_points=n, streamed=True)
+    if fmt == "npy":
         try:
             arr = np.load(p, mmap_mode="r")
         except ValueError as exc:
@@ -138,7 +141,7 @@ def open_scan(path: str | Path) -> ScanSource:
         if arr.ndim != 2 or arr.shape[1] < 3:
             raise ScanSourceError(f"{p.name}: expected an (n, >=3) array, got {arr.shape}")
         return ScanSource(path=p, format="npy", n_points=len(arr), streamed=True, _array=arr)
-    if suffix == ".ply":
+    if fmt == "ply":
         arr = _memmap_binary_ply(p)
         if arr is not None:
             return ScanSource(path=p, format="ply", n_points=len(arr), streamed=True, _array=arr)

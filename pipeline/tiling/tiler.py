@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.tiling.plan import DEFAULT_R0, TilingPlan, plan_tiles
+from pipeline.config import ReconstructConfig
+from pipeline.tiling.plan import TilingPlan, plan_tiles
 from pipeline.tiling.sources import DEFAULT_CHUNK, ScanSource, open_scan
 
 MANIFEST = "manifest.json"
@@ -181,9 +182,8 @@ def tile_scan(
     out_dir: str | Path,
     *,
     voxel: float | None = None,
-    resolution: int = 256,
+    config: ReconstructConfig | None = None,
     overlap_voxels: int | None = None,
-    r0: float = DEFAULT_R0,
     chunk_size: int = DEFAULT_CHUNK,
     buffer_bytes: int = 128 * 2**20,
     min_points: int = 1,
@@ -200,9 +200,10 @@ def tile_scan(
     voxel : float, optional
         Target site spacing in input units; None estimates it from point
         spacing (:func:`estimate_voxel`).
-    resolution : int
-        Sites per axis of one tile's grid (the pipeline's ``resolution``).
-    overlap_voxels, r0
+    config : ReconstructConfig, optional
+        The tiles' configuration: ``resolution`` is one tile's grid, the
+        largest patch radius sets the overlap (default: the defaults).
+    overlap_voxels
         See :func:`pipeline.tiling.plan.plan_tiles`.
     chunk_size : int
         Points read per chunk.
@@ -227,9 +228,7 @@ def tile_scan(
     if voxel is None:
         voxel = estimate_voxel(src)
     bounds = src.bounds(chunk_size)
-    plan = plan_tiles(
-        bounds, voxel=voxel, resolution=resolution, overlap_voxels=overlap_voxels, r0=r0
-    )
+    plan = plan_tiles(bounds, voxel=voxel, config=config, overlap_voxels=overlap_voxels)
     t_plan = time.perf_counter()
     writer = _TileWriter(out, buffer_bytes)
     n_read = 0

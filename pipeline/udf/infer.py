@@ -9,21 +9,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..device import resolve_device
 from .checkpoint import DEFAULT_WEIGHTS, load_weights, sha256
 from .model import LocalUDFNet, count_params, flops_per_query, normalise_patches
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    """``"auto"`` picks CUDA when present, else CPU; anything else is passed to torch."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as exc:
-        raise ValueError(f"unknown device {device!r}; use 'auto', 'cpu' or 'cuda[:i]'") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} requested but CUDA is not available")
-    return dev
 
 
 class UDFPredictor:

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..device import resolve_device
 from .checkpoint import save_weights
 from .config import TrainConfig
-from .infer import resolve_device
 from .model import LocalUDFNet, count_params, flops_per_query, normalise_patches
 from .synthetic import PatchSet, SyntheticConfig, generate
 

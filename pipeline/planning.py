@@ -1,0 +1,203 @@
+"""Query planning: which grid sites the network evaluates, with which radius.
+
+Modes (:class:`pipeline.config.Mode`)
+-------------------------------------
+``adaptive``
+    Queries on the coarse (resolution/2)^3 lattice with more than
+    ``min_neighbours`` points within r0; surface variation sigma of each; radius
+    r0 s(sigma) from the percentiles of sigma; queries with sigma above
+    ``refine_threshold`` add the 26 fine sites of their 3x3x3 block (these
+    inherit the parent's sigma and radius); the other fine sites are filled later.
+``baseline``
+    Plain LoSF: every fine site with more than ``min_neighbours`` points within
+    r0 evaluated, fixed radius r0, centroid padding, no fill.
+
+r0 is stated at resolution 256 and scaled with the grid
+(:meth:`pipeline.config.RadiusConfig.r0_at`), so the radius is the same number
+of voxels at every resolution. :func:`plan_queries` returns a :class:`QueryPlan`
+that produces the queries chunk by chunk, so the baseline's ~10^6 fine
+neighbour lists at 256 are never all in memory.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .config import Mode, ReconstructConfig
+from .curvature import neighbourhood_variation
+from .errors import ReconstructionError
+from .normalise import UnitCube
+from .patches import lattice_keys
+from .queries import Grid, Neighbours, gather_neighbours, near_surface_neighbours, refinement_sites
+from .radius import RadiusSchedule, fit_schedule
+
+__all__ = ["CHUNK", "QueryChunk", "QueryPlan", "coarse_sigma", "plan_queries", "site_keys"]
+
+#: Queries per patch/inference chunk: bounds memory ((chunk, K, 3) float32 = 48 MB).
+CHUNK = 32768
+
+#: One chunk of queries: flat site ids, sorted neighbour lists, patch radius and
+#: the padding rule (duplicate instead of centroid padding) of each query.
+QueryChunk = tuple[np.ndarray, Neighbours, np.ndarray, np.ndarray]
+
+
+@dataclass
+class QueryPlan:
+    """The queries of a run, produced chunk by chunk for patching and inference.
+
+    Attributes
+    ----------
+    chunks : callable
+        ``chunks()`` yields :data:`QueryChunk` tuples.
+    stages : dict
+        What the planning found (r0, query counts, sigma percentiles), for the report.
+    seconds : dict
+        Time per planning step.
+    total : int, optional
+        Queries to evaluate when known up front (adaptive); None when streamed.
+    """
+
+    chunks: Callable[[], Iterator[QueryChunk]]
+    stages: dict[str, Any]
+    seconds: dict[str, float]
+    total: int | None = None
+
+
+def site_keys(
+    grid: Grid, unit: UnitCube, offset: np.ndarray, sites: np.ndarray, seed: int
+) -> np.ndarray:
+    """A stable integer identity of each site: its position on the world lattice
+    of spacing h (input frame, offset included), mixed with the seed. Tiles of a
+    large scan share that lattice, so the same site gets the same patch subset in
+    every tile that evaluates it (:func:`pipeline.patches.build_patches`)."""
+    h_world = grid.h / unit.scale
+    w = np.rint(unit.inverse(grid.xyz(sites), offset=offset) / h_world).astype(np.int64)
+    return lattice_keys(w, seed)
+
+
+def _coarse_sigma(
+    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
+) -> tuple[np.ndarray, Neighbours, np.ndarray, dict[str, float]]:
+    """Near-surface coarse sites, their neighbour lists (gathered to the largest
+    radius) and their surface variation sigma."""
+    s = cfg.sampling
+    t = time.perf_counter()
+    found = list(
+        near_surface_neighbours(
+            pts,
+            tree,
+            grid,
+            step=2,
+            radius=cfg.r0,
+            gather_radius=cfg.r0 * cfg.radius.max_factor,
+            k=s.gather_k,
+            min_neighbours=s.min_neighbours,
+        )
+    )
+    if not found:
+        raise ReconstructionError(
+            f"no query has more than {s.min_neighbours} points within r0 = {cfg.r0:.4g} "
+            "(cloud too sparse for this resolution)"
+        )
+    coarse = np.concatenate([f[0] for f in found])
+    nb = Neighbours.concat([f[1] for f in found], sentinel=len(pts))
+    del found
+    t_select = time.perf_counter() - t
+    t = time.perf_counter()
+    sigma = neighbourhood_variation(pts, nb, radius=cfg.r0)
+    return coarse, nb, sigma, {"select_gather": t_select, "curvature": time.perf_counter() - t}
+
+
+def coarse_sigma(points: np.ndarray, config: ReconstructConfig) -> np.ndarray:
+    """Sigma of the coarse queries of a cloud already in the unit cube (the
+    numbers whose percentiles set the radius schedule); empty when no query has
+    enough points."""
+    grid = Grid.for_resolution(config.resolution)
+    try:
+        return _coarse_sigma(points, cKDTree(points), grid, config)[2]
+    except ReconstructionError:
+        return np.zeros(0)
+
+
+def _schedule(sigma: np.ndarray, cfg: ReconstructConfig) -> RadiusSchedule:
+    r = cfg.radius
+    knobs = {"s_max": r.s_max, "s_min": r.s_min, "alpha": r.alpha, "beta": r.beta}
+    if r.sigma_percentiles is None:
+        return fit_schedule(sigma, **knobs)
+    return RadiusSchedule(*r.sigma_percentiles, **knobs)
+
+
+def _adaptive(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig) -> QueryPlan:
+    r0, k = cfg.r0, cfg.sampling.gather_k
+    coarse, nb, sigma, seconds = _coarse_sigma(pts, tree, grid, cfg)
+    t = time.perf_counter()
+    sched = _schedule(sigma, cfg)
+    radius = r0 * sched.scale(sigma)
+    duplicate = sigma > sched.p60
+    thr = cfg.sampling.refine_threshold
+    parents = np.flatnonzero(sigma > (np.inf if thr is None else thr))
+    children, owner = refinement_sites(grid, coarse[parents], priority=sigma[parents])
+    prow = parents[owner]  # coarse row of each child's parent
+    seconds["radius_refine"] = time.perf_counter() - t
+    n_coarse = len(coarse)
+    child_radius, child_dup = radius[prow], duplicate[prow]
+    r_child = float(child_radius.max()) if len(prow) else r0
+
+    def chunks() -> Iterator[QueryChunk]:
+        for s in range(0, n_coarse, CHUNK):
+            sl = slice(s, min(s + CHUNK, n_coarse))
+            yield coarse[sl], nb.take(sl), radius[sl], duplicate[sl]
+        for s in range(0, len(children), CHUNK):
+            sl = slice(s, min(s + CHUNK, len(children)))
+            # children are searched in the tree (not from the parent's list): their
+            # radius is the parent's, so the search finds few points and is cheap
+            cnb = gather_neighbours(tree, grid.xyz(children[sl]), radius=r_child, k=k)
+            yield children[sl], cnb, child_radius[sl], child_dup[sl]
+
+    stages = {
+        "r0": r0,
+        "coarse_queries": int(n_coarse),
+        "refined_parents": int(len(parents)),
+        "refinement_sites": int(len(children)),
+        "sigma_percentiles": sched.as_dict(),
+        "neighbour_lists_truncated": int(nb.truncated.sum()),
+    }
+    return QueryPlan(chunks, stages, seconds, total=n_coarse + len(children))
+
+
+def _baseline(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig) -> QueryPlan:
+    r0, s = cfg.r0, cfg.sampling
+    stages: dict[str, Any] = {"r0": r0}
+
+    def chunks() -> Iterator[QueryChunk]:
+        # streaming: ~10^6 fine lists at 256 are gathered as the network consumes them
+        n = 0
+        for sites, nb in near_surface_neighbours(
+            pts, tree, grid, step=1, radius=r0, k=s.gather_k, min_neighbours=s.min_neighbours
+        ):
+            n += len(sites)
+            yield sites, nb, np.full(len(sites), r0), np.zeros(len(sites), dtype=bool)
+        stages["fine_queries"] = n
+
+    return QueryPlan(chunks, stages, {})
+
+
+def plan_queries(
+    pts: np.ndarray, tree: cKDTree, grid: Grid, config: ReconstructConfig
+) -> QueryPlan:
+    """The query plan of ``config.mode`` for unit-cube points ``pts``.
+
+    Raises
+    ------
+    ReconstructionError
+        No coarse query has enough points (adaptive; the baseline finds out
+        while streaming and ends with no evaluated query instead).
+    """
+    build = _adaptive if config.mode is Mode.ADAPTIVE else _baseline
+    return build(pts, tree, grid, config)

@@ -1,0 +1,68 @@
+"""The report of one reconstruction: the JSON document beside every mesh.
+
+One builder, so the CLI, the worker and the tiles (each tile's report is one of
+these) write the same keys. docs/pipeline.md lists them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .config import ReconstructConfig
+from .io import PointCloud
+from .jsonutil import jsonable
+from .normalise import UnitCube
+from .planning import QueryPlan
+from .queries import Grid
+
+__all__ = ["build_report"]
+
+
+def build_report(
+    pc: PointCloud,
+    config: ReconstructConfig,
+    *,
+    timings: dict[str, float],
+    unit: UnitCube,
+    grid: Grid,
+    plan: QueryPlan,
+    outliers: dict[str, Any],
+    n_outliers: int,
+    n_evaluated: int,
+    n_filled: int,
+    n_vertices: int,
+    n_faces: int,
+    model: dict[str, Any],
+    extract: Any,
+) -> dict[str, Any]:
+    """JSON-ready ``source``, ``format``, ``timings`` (s, 4 decimals), ``counts``,
+    ``options`` (the flat config), ``model`` and ``stages`` (planning details,
+    outlier step, grid, frame, extractor timings and info)."""
+    return {
+        "source": pc.source,
+        "format": pc.format,
+        "timings": {k: round(float(v), 4) for k, v in timings.items()},
+        "counts": {
+            "points_read": int(pc.n_read),
+            "points_dropped_nonfinite": int(pc.n_nonfinite),
+            "points_dropped_duplicate": int(pc.n_duplicates),
+            "points_dropped_outliers": int(n_outliers),
+            "queries_evaluated": int(n_evaluated),
+            "queries_filled": int(n_filled),
+            "vertices": int(n_vertices),
+            "faces": int(n_faces),
+        },
+        "options": config.to_flat(),
+        "model": jsonable(model),
+        "stages": jsonable(
+            {
+                **plan.stages,
+                "outliers": outliers,
+                "seconds": plan.seconds,
+                "grid": {"n": grid.n, "lo": grid.lo, "hi": grid.hi, "h": grid.h},
+                "offset": pc.offset.tolist(),
+                "unit_cube": {"centre": unit.centre.tolist(), "scale": unit.scale},
+                "extract": {"timings": extract.timings, "info": extract.info},
+            }
+        ),
+    }
