@@ -12,14 +12,26 @@ import secrets
 import time
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
-from typing import Any, Literal
+from enum import StrEnum
+from typing import Any
 
 from pydantic import BaseModel, Field
 
 from .storage import NotFound, Storage
 
-JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-TERMINAL: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
+
+class JobState(StrEnum):
+    """A job's state; :mod:`core.lifecycle` owns the changes between them."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+#: The states a job ends in (everything but queued and running).
+TERMINAL: frozenset[JobState] = frozenset(JobState) - {JobState.QUEUED, JobState.RUNNING}
 MESH_FORMATS = ("ply", "obj", "glb")
 _TENANT_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 _ID_RE = re.compile(r"^[0-9a-f]{20}$")
@@ -28,6 +40,11 @@ _ID_EPOCH_MAX = 16**12 - 1
 
 def now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def parse_time(iso: str) -> float:
+    """Seconds since the epoch of a :func:`now_iso` timestamp."""
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
 
 
 def new_job_id() -> str:
@@ -70,7 +87,7 @@ class JobRecord(BaseModel):
     tenant: str
     name: str | None = None
     tags: list[str] = Field(default_factory=list)
-    state: JobState = "queued"
+    state: JobState = JobState.QUEUED
     stage: str | None = None
     progress: float = 0.0  # percent
     options: dict[str, Any] = Field(default_factory=dict)

@@ -109,6 +109,31 @@ class Live:
     def tenant_of(self, job_id: str) -> str | None:
         return self.r.hget(f"{self.p}tenant", job_id)
 
+    # tiled jobs: the chord of tile tasks (a set of finished tiles, a total, a merge guard)
+    def _tiled(self, job_id: str) -> tuple[str, str, str]:
+        p = f"{self.p}tiled:{job_id}:"
+        return p + "done", p + "total", p + "merge"
+
+    def start_tiles(self, job_id: str, total: int, *, ttl: int = 7 * 86400) -> None:
+        """A fan-out of ``total`` tiles begins: no tile done, no merge claimed yet."""
+        done, total_key, merge = self._tiled(job_id)
+        self.r.delete(done, merge)
+        self.r.set(total_key, total, ex=ttl)
+
+    def tile_done(self, job_id: str, name: str) -> bool:
+        return bool(self.r.sismember(self._tiled(job_id)[0], name))
+
+    def finish_tile(self, job_id: str, name: str) -> tuple[int, int]:
+        """Count tile ``name`` done (once, however often it is redelivered); returns
+        (tiles done, tiles in all)."""
+        done, total_key, _ = self._tiled(job_id)
+        self.r.sadd(done, name)
+        return int(self.r.scard(done)), int(self.r.get(total_key) or 0)
+
+    def claim_merge(self, job_id: str, *, ttl: int = 7 * 86400) -> bool:
+        """True for exactly one caller: the one that enqueues the merge."""
+        return bool(self.r.set(self._tiled(job_id)[2], "1", nx=True, ex=ttl))
+
     def ping(self) -> float:
         t = time.perf_counter()
         self.r.ping()

@@ -14,6 +14,7 @@ import logging
 import threading
 
 from core.jobs import TERMINAL, JobRecord, JobStore
+from core.lifecycle import Event, allowed, apply
 
 log = logging.getLogger("geola.worker")
 
@@ -31,12 +32,12 @@ def recover_orphans(store: JobStore, live, send) -> list[str]:
         flag = {}
 
         def change(r: JobRecord, flag=flag, job_id=job_id):
-            if r.state != "running" or live.run_owner(job_id) is not None:
+            if not allowed(r.state, Event.REQUEUE) or live.run_owner(job_id) is not None:
                 return False
             if r.options.get("voxel") is not None:
                 flag["tiled"] = True  # tiled jobs hold no lease: their tasks recover by redelivery
                 return False
-            r.state, r.stage = "queued", "requeued after worker loss"
+            apply(r, Event.REQUEUE, stage="requeued after worker loss")
             flag["requeue"] = True
             return r
 

@@ -8,7 +8,6 @@ redelivered job overwrites the same objects and never adds a second copy.
 from __future__ import annotations
 
 import ctypes
-import json
 import logging
 import tempfile
 import threading
@@ -17,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.jobs import TERMINAL, Artifact, JobRecord, JobStore, now_iso
+from core.jobs import TERMINAL, JobRecord, JobState, JobStore, parse_time
+from core.lifecycle import Event, TransitionRefused, apply
 
 log = logging.getLogger("geola.worker")
 
@@ -130,7 +130,7 @@ class _Progress:
             pct = round(100.0 * min(max(float(fraction), 0.0), 1.0), 1)
 
             def change(r: JobRecord):
-                if r.state != "running":
+                if r.state != JobState.RUNNING:
                     return False
                 r.stage, r.progress = stage, pct
                 return r
@@ -161,7 +161,7 @@ def run_job(
         live.forget_active(job_id)
         return f"skipped: already {rec.state}"
     if rec.cancel_requested or live.cancel_requested(job_id):
-        finish_job(store, live, rec, "cancelled", error="cancelled before it started")
+        finish_job(store, live, rec, Event.CANCEL, error="cancelled before it started")
         return "cancelled"
     token = live.acquire_run(job_id, owner, ttl=settings.heartbeat_ttl_s)
     if token is None:
@@ -177,24 +177,27 @@ def run_job(
 
 def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, hb) -> str:
     from pipeline.io import read_points
-    from pipeline.reconstruct import ReconstructOptions, reconstruct, save_mesh
+    from pipeline.reconstruct import reconstruct
 
+    from .outputs import job_config, store_outputs
     from .quality import gt_scores, input_distance, mesh_stats
 
     started = time.time()
-    wait = max(0.0, started - _parse_time(rec.created_at) - rec.timings.get("upload", 0.0))
+    wait = max(0.0, started - parse_time(rec.created_at) - rec.timings.get("upload", 0.0))
 
     def start(r: JobRecord):
-        r.state, r.stage, r.progress = "running", "fetch", 0.0
-        r.started_at, r.finished_at, r.error = now_iso(), None, None
-        r.attempts += 1
-        r.worker = owner
+        try:
+            apply(r, Event.START, stage="fetch", worker=owner, count_attempt=True)
+        except TransitionRefused:
+            return False  # ended meanwhile (cancelled while queued)
         r.timings["queue_wait"] = round(wait, 3)
         return r
 
     rec = store.update(rec.tenant, rec.id, start)
     if rec is None:
         return "skipped: deleted"
+    if rec.state != JobState.RUNNING:
+        return f"skipped: already {rec.state}"
     live.set_progress(rec.id, "fetch", 0.0)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix=f"geola-job-{rec.id}-") as tmp:
@@ -206,25 +209,20 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
             gt_path = tmpd / ("gt-" + Path(rec.gt.filename).name)
             store.storage.get_file(rec.gt.key, gt_path)
         fetch_s = time.perf_counter() - t0
-        options = ReconstructOptions(
-            mode=rec.options.get("mode", settings.default_mode),
-            resolution=int(rec.options.get("resolution", settings.default_resolution)),
-            device=settings.device,
-            weights=settings.weights,
-        )
         progress = _Progress(store, live, rec, hb, settings.progress_write_interval_s)
         try:
+            config = job_config(rec, settings)
             with hb:  # the watchdog may interrupt only this block
                 cloud = read_points(src)
-                result = reconstruct(cloud, options, progress=progress)
+                result = reconstruct(cloud, config, progress=progress)
         except JobCancelled:
-            finish_job(store, live, rec, "cancelled", error="cancelled while running")
+            finish_job(store, live, rec, Event.CANCEL, error="cancelled while running")
             return "cancelled"
         except LeaseLost:
             return "skipped: lease lost to another worker"
         except Exception as exc:
             log.exception("job %s failed", rec.id)
-            finish_job(store, live, rec, "failed", error=f"{type(exc).__name__}: {exc}")
+            finish_job(store, live, rec, Event.FAIL, error=f"{type(exc).__name__}: {exc}")
             return "failed"
         live.set_progress(rec.id, "store", 1.0)
         t1 = time.perf_counter()
@@ -239,13 +237,6 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
             quality["gt"] = gt_scores(v, f, str(gt_path), n_samples=settings.gt_metric_samples)
         metrics_s = time.perf_counter() - t1
         t2 = time.perf_counter()
-        artifacts: list[Artifact] = []
-        for fmt in rec.formats:
-            out = tmpd / f"mesh.{fmt}"
-            save_mesh(v, f, out)
-            key = rec.prefix + out.name
-            size = store.storage.put_file(key, out, content_type=_CONTENT_TYPES[fmt])
-            artifacts.append(Artifact(name=out.name, key=key, bytes=size, kind="mesh"))
         report = dict(result.report)
         report["job"] = {
             "id": rec.id,
@@ -254,13 +245,7 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
             "input": rec.input.filename,
         }
         report["quality"] = quality
-        body = json.dumps(report, indent=1, default=_json_default).encode()
-        store.storage.put_bytes(rec.prefix + "report.json", body, content_type="application/json")
-        artifacts.append(
-            Artifact(
-                name="report.json", key=rec.prefix + "report.json", bytes=len(body), kind="report"
-            )
-        )
+        artifacts = store_outputs(store.storage, rec, v, f, report, tmpd)
         store_s = time.perf_counter() - t2
 
     timings = {k: float(x) for k, x in (result.report.get("timings") or {}).items()}
@@ -271,8 +256,10 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
     counts["points_input"] = int(len(cloud.points))
 
     def done(r: JobRecord):
-        r.state, r.stage, r.progress = "succeeded", "done", 100.0
-        r.finished_at = now_iso()
+        try:
+            apply(r, Event.SUCCEED)
+        except TransitionRefused:
+            return False
         r.timings.update({k: round(x, 4) for k, x in timings.items()})
         r.timings["wall"] = round(time.time() - started, 4)
         r.counts, r.metrics = counts, quality
@@ -280,45 +267,39 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
         r.artifacts = keep + artifacts
         return r
 
-    if store.update(rec.tenant, rec.id, done) is None:
+    final = store.update(rec.tenant, rec.id, done)
+    if final is None:
         # deleted while we ran: remove what we just wrote so nothing is left behind
         store.storage.delete_prefix(rec.prefix)
         return "skipped: deleted while running"
     live.clear_progress(rec.id)
     live.forget_active(rec.id)
+    if final.state != JobState.SUCCEEDED:
+        return f"skipped: job {final.state} meanwhile"
     return "succeeded"
-
-
-_CONTENT_TYPES = {
-    "ply": "application/octet-stream",
-    "obj": "text/plain",
-    "glb": "model/gltf-binary",
-}
 
 
 def finish_job(
     store: JobStore,
     live,
     rec: JobRecord,
-    state: str,
+    event: Event,
     *,
     error: str | None,
-    keep_terminal: bool = False,
     clear_cancel: bool = True,
 ) -> None:
-    """Record a terminal state and drop the job's live keys.
+    """End a job by ``event`` (fail or cancel) and drop its live keys.
 
-    ``keep_terminal`` leaves a record that already ended untouched (tiled jobs,
-    whose tile tasks may race to finish one job); ``clear_cancel=False`` keeps a
-    cancel flag for tile tasks still queued, so they skip.
+    A record that already ended stays as it is (the lifecycle refuses a second
+    end: tile tasks of one tiled job may race to finish it); ``clear_cancel=False``
+    keeps a cancel flag for tile tasks still queued, so they skip.
     """
 
     def change(r: JobRecord):
-        if keep_terminal and r.state in TERMINAL:
+        try:
+            apply(r, event, error=error)
+        except TransitionRefused:
             return False
-        r.state, r.error, r.finished_at = state, error, now_iso()
-        if state == "cancelled":
-            r.stage = "cancelled"
         return r
 
     store.update(rec.tenant, rec.id, change)
@@ -326,19 +307,3 @@ def finish_job(
     if clear_cancel:
         live.clear_cancel(rec.id)
     live.forget_active(rec.id)
-
-
-def _parse_time(iso: str) -> float:
-    from datetime import datetime
-
-    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    return str(obj)

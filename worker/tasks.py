@@ -11,6 +11,7 @@ from celery.signals import worker_ready, worker_shutdown
 
 from core.config import get_settings
 from core.jobs import JobStore
+from core.lifecycle import Event, TransitionRefused, apply
 from core.live import Live
 from core.storage import TransientStorageError, make_storage
 from core.tasks import TASK_RECONSTRUCT, TASK_RECOVER, send_reconstruct
@@ -68,11 +69,12 @@ def reconstruct_job(self, tenant: str, job_id: str) -> str:
 
 def _give_up(store: JobStore, live: Live, tenant: str, job_id: str, exc: Exception) -> None:
     """Out of retries: fail the job (else the reaper would requeue it for ever)."""
-    from core.jobs import now_iso
 
     def change(r):
-        r.state, r.error, r.finished_at = "failed", f"storage unavailable: {exc}", now_iso()
-        return r
+        try:
+            return apply(r, Event.FAIL, error=f"storage unavailable: {exc}")
+        except TransitionRefused:
+            return False  # ended meanwhile
 
     try:
         store.update(tenant, job_id, change)

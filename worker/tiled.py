@@ -29,11 +29,15 @@ from typing import Any
 
 import numpy as np
 
+from core.jobs import TERMINAL, JobState, parse_time
+from core.lifecycle import Event, TransitionRefused, apply
 from core.tasks import TASK_MERGE, TASK_TILE, send_merge, send_tile
+from pipeline.jsonutil import jsonable
 from pipeline.tiling.run import PipelineTile, TileError, TileResult, reconstruct_tile
 from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 
+from .outputs import content_type, job_config, store_outputs
 from .runner import finish_job
 
 log = logging.getLogger("geola.worker.tiled")
@@ -45,14 +49,11 @@ def tiles_prefix(rec: Any) -> str:
     return rec.prefix + "tiles/"
 
 
-def _keys(live: Any, job_id: str) -> tuple[str, str, str]:
-    p = f"{live.p}tiled:{job_id}:"
-    return p + "done", p + "total", p + "merge"
-
-
 def _update(store: Any, rec: Any, **fields: Any) -> Any:
+    """Progress, counts and timings of a job that has not ended (never its state)."""
+
     def change(r):
-        if r.state in ("succeeded", "failed", "cancelled"):
+        if r.state in TERMINAL:
             return False
         for k, v in fields.items():
             if k in ("counts", "timings"):
@@ -64,10 +65,10 @@ def _update(store: Any, rec: Any, **fields: Any) -> Any:
     return store.update(rec.tenant, rec.id, change)
 
 
-def _finish_tiled(store: Any, live: Any, rec: Any, state: str, error: str) -> None:
+def _finish_tiled(store: Any, live: Any, rec: Any, event: Event, error: str) -> None:
     """End a tiled job: tile tasks may race to end the same job, so a record that
     already ended stays as it is, and the cancel flag stays for queued tiles."""
-    finish_job(store, live, rec, state, error=error, keep_terminal=True, clear_cancel=False)
+    finish_job(store, live, rec, event, error=error, clear_cancel=False)
 
 
 def fan_out(
@@ -84,38 +85,45 @@ def fan_out(
     ``enqueue_tile(tenant, job_id, tile_name)`` sends the task (Celery in
     production, a direct call in tests).
     """
-    from core.jobs import now_iso
-
     rec = store.get(tenant, job_id)
     if rec is None:
         return "skipped: no such job"
-    if rec.state in ("succeeded", "failed", "cancelled"):
+    if rec.state in TERMINAL:
         return f"skipped: already {rec.state}"
     voxel = rec.options.get("voxel")
     voxel = None if voxel in (None, "auto") else float(voxel)
-    resolution = int(rec.options.get("resolution", settings.default_resolution))
-    rec = _update(store, rec, state="running", stage="tile", progress=0.0, started_at=now_iso())
+
+    def start(r):
+        try:
+            return apply(r, Event.START, stage="tile")
+        except TransitionRefused:
+            return False
+
+    rec = store.update(tenant, job_id, start)
+    if rec is None or rec.state != JobState.RUNNING:
+        return f"skipped: {'no such job' if rec is None else 'already ' + rec.state}"
     t0 = time.perf_counter()
     prefix = tiles_prefix(rec)
     with tempfile.TemporaryDirectory(prefix=f"geola-tile-{job_id}-") as tmp:
         src = Path(tmp) / Path(rec.input.filename).name
         store.storage.get_file(rec.input.key, src)
         try:
-            manifest = tile_scan(src, Path(tmp) / "tiles", voxel=voxel, resolution=resolution)
+            config = job_config(rec, settings)
+            manifest = tile_scan(src, Path(tmp) / "tiles", voxel=voxel, config=config)
         except (ValueError, OSError) as exc:
-            _finish_tiled(store, live, rec, "failed", f"tiling failed: {type(exc).__name__}: {exc}")
+            _finish_tiled(
+                store, live, rec, Event.FAIL, f"tiling failed: {type(exc).__name__}: {exc}"
+            )
             return "failed"
-        share_scan_schedule(manifest, _options(rec, settings))
+        share_scan_schedule(manifest, config)
         for e in manifest.tiles:
             store.storage.put_file(prefix + e.file, manifest.directory / e.file)
         store.storage.put_file(prefix + MANIFEST, manifest.directory / MANIFEST)
     names = [e.name for e in manifest.tiles]
     if not names:
-        _finish_tiled(store, live, rec, "failed", "tiling found no finite points")
+        _finish_tiled(store, live, rec, Event.FAIL, "tiling found no finite points")
         return "failed"
-    done_key, total_key, merge_key = _keys(live, job_id)
-    live.r.delete(done_key, merge_key)
-    live.r.set(total_key, len(names), ex=7 * 86400)
+    live.start_tiles(job_id, len(names))
     _update(
         store,
         rec,
@@ -151,17 +159,20 @@ def run_tile(
     rec = store.get(tenant, job_id)
     if rec is None:
         return "skipped: no such job"
-    if rec.state in ("succeeded", "failed", "cancelled"):
+    if rec.state in TERMINAL:
         return f"skipped: job {rec.state}"
     if rec.cancel_requested or live.cancel_requested(job_id):
-        _finish_tiled(store, live, rec, "cancelled", "cancelled while tiles were running")
+        _finish_tiled(store, live, rec, Event.CANCEL, "cancelled while tiles were running")
         return "cancelled"
-    done_key, total_key, merge_key = _keys(live, job_id)
-    if live.r.sismember(done_key, name):
+    if live.tile_done(job_id, name):
         return "skipped: tile already done"
     prefix = tiles_prefix(rec)
     if reconstructor is None:
-        reconstructor = PipelineTile(_options(rec, settings))
+        try:
+            reconstructor = PipelineTile(job_config(rec, settings))
+        except ValueError as exc:
+            _finish_tiled(store, live, rec, Event.FAIL, f"{type(exc).__name__}: {exc}")
+            return "failed"
     with tempfile.TemporaryDirectory(prefix=f"geola-{job_id}-{name}-") as tmp:
         d = Path(tmp)
         store.storage.get_file(prefix + MANIFEST, d / MANIFEST)
@@ -169,45 +180,32 @@ def run_tile(
         try:
             res = reconstruct_tile(d, name, reconstructor=reconstructor, retries=retries)
         except TileError as exc:
-            _finish_tiled(store, live, rec, "failed", str(exc))
+            _finish_tiled(store, live, rec, Event.FAIL, str(exc))
             return "failed"
-        store.storage.put_file(prefix + res.path.name, res.path)
+        store.storage.put_file(
+            prefix + res.path.name, res.path, content_type=content_type(res.path.name)
+        )
         store.storage.put_bytes(
             prefix + f"{name}.report.json",
-            json.dumps(res.to_json(), default=str).encode(),
-            content_type="application/json",
+            json.dumps(jsonable(res.to_json()), default=str).encode(),
+            content_type=content_type(".json"),
         )
-    live.r.sadd(done_key, name)
-    done = int(live.r.scard(done_key))
-    total = int(live.r.get(total_key) or 0)
+    done, total = live.finish_tile(job_id, name)
     frac = done / max(total, 1)
     live.set_progress(job_id, "tiles", 0.95 * frac)
     _update(store, rec, stage="tiles", progress=round(95.0 * frac, 1), counts={"tiles_done": done})
-    if total and done >= total and live.r.set(merge_key, "1", nx=True, ex=7 * 86400):
+    if total and done >= total and live.claim_merge(job_id):
         enqueue_merge(tenant, job_id)
     return f"tile {name} done ({done}/{total})"
-
-
-def _options(rec: Any, settings: Any) -> Any:
-    from pipeline.reconstruct import ReconstructOptions
-
-    return ReconstructOptions(
-        mode=rec.options.get("mode", settings.default_mode),
-        resolution=int(rec.options.get("resolution", settings.default_resolution)),
-        device=settings.device,
-        weights=settings.weights,
-    )
 
 
 def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any) -> str:
     """The chord callback: merge the tile meshes, store mesh(es), report and
     optional per-tile meshes, and mark the job succeeded."""
-    from core.jobs import Artifact, now_iso
-    from pipeline.meshio import save_mesh
-    from pipeline.tiling.run import merge_tile_results, write_tile_meshes
+    from pipeline.tiling.run import merge_tile_results, tiled_report, write_tile_meshes
 
     rec = store.get(tenant, job_id)
-    if rec is None or rec.state in ("succeeded", "failed", "cancelled"):
+    if rec is None or rec.state in TERMINAL:
         return "skipped"
     live.set_progress(job_id, "merge", 0.95)
     _update(store, rec, stage="merge", progress=95.0)
@@ -217,59 +215,49 @@ def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any)
         d = Path(tmp)
         store.storage.get_file(prefix + MANIFEST, d / MANIFEST)
         manifest = TileManifest.load(d)
-        results, tile_reports = [], []
+        results = []
         for e in manifest.tiles:
             path = d / f"{e.name}.mesh.npz"
             store.storage.get_file(prefix + path.name, path)
             tr = json.loads(store.storage.get_bytes(prefix + f"{e.name}.report.json"))
-            tile_reports.append(tr)
             results.append(
                 TileResult(e.name, e.n_points, tr["seconds"], tr["attempts"], path, tr["report"])
             )
         merged = merge_tile_results(manifest, results)
         merge_s = time.perf_counter() - t0
-        artifacts = []
-        for fmt in rec.formats:
-            out = d / f"mesh.{fmt}"
-            save_mesh(merged.vertices, merged.faces, out)
-            key = rec.prefix + out.name
-            size = store.storage.put_file(key, out)
-            artifacts.append(Artifact(name=out.name, key=key, bytes=size, kind="mesh"))
+        extra = []
         if rec.options.get("tile_meshes"):
             index = write_tile_meshes(manifest, merged, d / "tile_meshes")
             for f in sorted(index.parent.iterdir()):
-                key = rec.prefix + "tile_meshes/" + f.name
-                size = store.storage.put_file(key, f)
                 kind = "report" if f.suffix == ".json" else "mesh"
-                artifacts.append(
-                    Artifact(name="tile_meshes/" + f.name, key=key, bytes=size, kind=kind)
-                )
-        tile_seconds = [t["seconds"] for t in tile_reports]
-        report = {
-            "job": {"id": rec.id, "input": rec.input.filename, "tiled": True},
-            "plan": manifest.plan.to_json(),
-            "tiler": manifest.timings,
-            "tiles": tile_reports,
-            "merge": merged.info,
-            "timings": {
-                "tiles_sum": float(np.sum(tile_seconds)),
-                "tile_max": float(np.max(tile_seconds)),
+                extra.append(("tile_meshes/" + f.name, f, kind))
+        tile_seconds = [r.seconds for r in results]
+        tiles_sum, tile_max = float(np.sum(tile_seconds)), float(np.max(tile_seconds))
+        report = tiled_report(
+            manifest,
+            results,
+            merged,
+            timings={
+                "tile": float(rec.timings.get("tile", 0.0)),
+                "reconstruct": tiles_sum,  # tile tasks run in parallel: the sum of their times
                 "merge": merge_s,
+                "total": time.time() - parse_time(rec.started_at or rec.created_at),
+                "tiles_sum": tiles_sum,
+                "tile_max": tile_max,
             },
-        }
-        body = json.dumps(report, indent=1, default=str).encode()
-        store.storage.put_bytes(rec.prefix + "report.json", body, content_type="application/json")
-        artifacts.append(
-            Artifact(
-                name="report.json", key=rec.prefix + "report.json", bytes=len(body), kind="report"
-            )
+            workers="celery",
+        )
+        report["job"] = {"id": rec.id, "input": rec.input.filename, "tiled": True}
+        artifacts = store_outputs(
+            store.storage, rec, merged.vertices, merged.faces, report, d, extra=extra
         )
 
     def done(r):
-        if r.state in ("succeeded", "failed", "cancelled"):
-            return False
-        r.state, r.stage, r.progress, r.finished_at = "succeeded", "done", 100.0, now_iso()
-        r.timings.update({"merge": round(merge_s, 4), "tiles_sum": round(sum(tile_seconds), 4)})
+        try:
+            apply(r, Event.SUCCEED)
+        except TransitionRefused:
+            return False  # cancelled or failed by a sibling meanwhile
+        r.timings.update({"merge": round(merge_s, 4), "tiles_sum": round(tiles_sum, 4)})
         r.counts.update(
             {
                 "vertices": int(len(merged.vertices)),

@@ -1,0 +1,85 @@
+"""What plain and tiled jobs share: the job's config, and storing its outputs.
+
+:func:`job_config` turns a record's options into the pipeline's
+:class:`~pipeline.config.ReconstructConfig`, once per task (the API validated
+them with the same rules, so a record it saved always converts).
+:func:`store_outputs` writes the meshes in the job's formats, any extra files
+and the report under the job's prefix, with one content-type table.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.jobs import Artifact, JobRecord
+from pipeline.config import ReconstructConfig
+from pipeline.jsonutil import jsonable
+
+#: Content type of a stored output, by suffix (anything else: octet-stream).
+CONTENT_TYPES = {
+    ".ply": "application/octet-stream",
+    ".obj": "text/plain",
+    ".glb": "model/gltf-binary",
+    ".json": "application/json",
+    ".npz": "application/octet-stream",
+    ".npy": "application/octet-stream",
+}
+
+
+def content_type(name: str) -> str:
+    return CONTENT_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
+
+
+def job_config(rec: JobRecord, settings: Any) -> ReconstructConfig:
+    """The pipeline config of a job: its mode and resolution (or the service's
+    defaults) on this worker's device and weights. Tiling-only options (voxel,
+    tile_meshes) are not pipeline options and stay out."""
+    return ReconstructConfig.from_flat(
+        {
+            "mode": rec.options.get("mode", settings.default_mode),
+            "resolution": rec.options.get("resolution", settings.default_resolution),
+            "device": settings.device,
+            "weights": settings.weights,
+        }
+    )
+
+
+def store_outputs(
+    storage: Any,
+    rec: JobRecord,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    report: dict[str, Any],
+    workdir: Path,
+    *,
+    extra: Iterable[tuple[str, Path, str]] = (),
+) -> list[Artifact]:
+    """Store ``mesh.<fmt>`` for each of the job's formats, each ``(name, path,
+    kind)`` of ``extra`` (a tiled job's per-tile meshes) and ``report.json``;
+    returns their artifacts in that order. Keys depend on the job id alone, so
+    a redelivered job overwrites the same objects."""
+    from pipeline.meshio import save_mesh
+
+    artifacts: list[Artifact] = []
+
+    def put(name: str, path: Path, kind: str) -> None:
+        key = rec.prefix + name
+        size = storage.put_file(key, path, content_type=content_type(name))
+        artifacts.append(Artifact(name=name, key=key, bytes=size, kind=kind))
+
+    for fmt in rec.formats:
+        out = workdir / f"mesh.{fmt}"
+        save_mesh(vertices, faces, out)
+        put(out.name, out, "mesh")
+    for name, path, kind in extra:
+        put(name, path, kind)
+    body = json.dumps(jsonable(report), indent=1, default=str).encode()
+    key = rec.prefix + "report.json"
+    storage.put_bytes(key, body, content_type=content_type(key))
+    artifacts.append(Artifact(name="report.json", key=key, bytes=len(body), kind="report"))
+    return artifacts
