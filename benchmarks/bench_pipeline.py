@@ -31,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline import reconstruct as R  # noqa: E402
+from pipeline.config import FillRule  # noqa: E402
 from pipeline.metrics import load_gt, mesh_metrics, normalise_gt, sample_input  # noqa: E402
 from tests.paths import MESHES  # noqa: E402
 
@@ -57,7 +58,7 @@ def _mesh_path(name: str) -> Path:
     return hits[0]
 
 
-def _run(path: Path, gt, opts: R.ReconstructOptions, *, patch_only: bool) -> dict:
+def _run(path: Path, gt, opts: R.ReconstructConfig, *, patch_only: bool) -> dict:
     t, c = time.perf_counter(), time.process_time()
     res = R.reconstruct(path, opts)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         "--fills",
         nargs="+",
         default=["paper"],
-        choices=list(R.FILL_RULES),
+        choices=[r.value for r in FillRule],
         help="adaptive fill rules to compare (each with every threshold)",
     )
     ap.add_argument("--iso", type=float, default=None, help="extraction iso in fine spacings")
@@ -179,12 +180,14 @@ def main(argv: list[str] | None = None) -> int:
             # warm-up: imports, model load and first-call costs are not stage costs
             if not args.patch_only:
                 try:
-                    R.reconstruct(path, R.ReconstructOptions(resolution=32, device=args.device))
+                    R.reconstruct(
+                        path, R.ReconstructConfig.from_flat(resolution=32, device=args.device)
+                    )
                 except R.ReconstructionError:
                     pass
             for thr in thresholds:
                 for fill in args.fills:
-                    o = R.ReconstructOptions(
+                    o = R.ReconstructConfig.from_flat(
                         resolution=args.resolution,
                         refine_threshold=thr,
                         device=args.device,
@@ -193,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
                     rows.append(_run(path, gt, o, patch_only=args.patch_only))
             if not args.no_baseline:
-                o = R.ReconstructOptions(
+                o = R.ReconstructConfig.from_flat(
                     mode="baseline", resolution=args.resolution, device=args.device, iso=args.iso
                 )
                 rows.append(_run(path, gt, o, patch_only=args.patch_only))

@@ -139,10 +139,11 @@ def build_bridge(path: Path, n_points: int, *, seed: int = 0, chunk: int = 1_000
 
 
 def _tiler_job(src: str, out: str, voxel: float, resolution: int) -> dict:
+    from pipeline.config import ReconstructConfig
     from pipeline.tiling import tile_scan
 
     t0 = time.perf_counter()
-    m = tile_scan(src, out, voxel=voxel, resolution=resolution)
+    m = tile_scan(src, out, voxel=voxel, config=ReconstructConfig.from_flat(resolution=resolution))
     return {
         "seconds": time.perf_counter() - t0,
         "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / MB,
@@ -156,10 +157,10 @@ def _tiler_job(src: str, out: str, voxel: float, resolution: int) -> dict:
 
 
 def _tile_job(tiles_dir: str, name: str, out_dir: str, resolution: int, device: str) -> dict:
-    from pipeline.reconstruct import ReconstructOptions
+    from pipeline.config import ReconstructConfig
     from pipeline.tiling.run import PipelineTile, reconstruct_tile
 
-    recon = PipelineTile(ReconstructOptions(resolution=resolution, device=device))
+    recon = PipelineTile(ReconstructConfig.from_flat(resolution=resolution, device=device))
     r = reconstruct_tile(tiles_dir, name, reconstructor=recon, out_dir=out_dir)
     return {
         "name": name,
@@ -309,11 +310,11 @@ def main(argv: list[str] | None = None) -> int:
 
         man = TileManifest.load(tiles_dir)
         if man.sigma_percentiles is None:  # what the local run and the fan-out do after tiling
-            from pipeline.reconstruct import ReconstructOptions
+            from pipeline.config import ReconstructConfig
             from pipeline.tiling.schedule import share_scan_schedule
 
             figures["schedule_s"] = share_scan_schedule(
-                man, ReconstructOptions(resolution=a.resolution, device=a.device)
+                man, ReconstructConfig.from_flat(resolution=a.resolution, device=a.device)
             )
             print(f"\nscan-wide radius schedule from 4 sample tiles: {figures['schedule_s']:.1f} s")
         names = connected_subset(man, a.recon_tiles)

@@ -77,8 +77,10 @@ def main(argv: list[str] | None = None) -> int:
             pc = read_points(path)
             unit = fit_unit_cube(pc.points)
             captured.clear()
-            R.reconstruct(path, R.ReconstructOptions(mode="baseline", resolution=args.resolution))
-            R.reconstruct(path, R.ReconstructOptions(resolution=args.resolution))
+            R.reconstruct(
+                path, R.ReconstructConfig.from_flat(mode="baseline", resolution=args.resolution)
+            )
+            R.reconstruct(path, R.ReconstructConfig.from_flat(resolution=args.resolution))
             base, adapt_paper = captured
             base_known = base < R.FAR
             coarse = np.zeros_like(base_known)

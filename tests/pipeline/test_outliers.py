@@ -159,8 +159,8 @@ def test_reconstruct_counts_and_option(monkeypatch):
     surf = sphere_points(8000, seed=9)
     pts = np.vstack([surf, plant(surf, 200, min_dist=0.1, seed=10)])
     pc = PointCloud.from_array(pts)
-    on = R.reconstruct(pc, R.ReconstructOptions(resolution=32))
-    off = R.reconstruct(pc, R.ReconstructOptions(resolution=32, outliers="off"))
+    on = R.reconstruct(pc, R.ReconstructConfig.from_flat(resolution=32))
+    off = R.reconstruct(pc, R.ReconstructConfig.from_flat(resolution=32, outliers="off"))
     assert on.report["counts"]["points_dropped_outliers"] >= 190
     assert off.report["counts"]["points_dropped_outliers"] == 0
     assert on.report["stages"]["outliers"]["mode"] == "auto"
@@ -171,7 +171,7 @@ def test_reconstruct_counts_and_option(monkeypatch):
     # the stand-in's surface sits ~1.2 h (0.05) off the points; strays would add blobs
     assert np.abs(np.linalg.norm(on.vertices, axis=1) - 0.5).max() < 0.08
     with pytest.raises(ValueError, match="outliers must be"):
-        R.ReconstructOptions(outliers="on").validate()
+        R.ReconstructConfig.from_flat(outliers="on")
 
 
 def test_cli_flag_reaches_the_options():
@@ -181,9 +181,12 @@ def test_cli_flag_reaches_the_options():
 
     sub = argparse.ArgumentParser().add_subparsers()
     p = cli.add_parser(sub, "reconstruct")
-    assert cli._options(p.parse_args(["in.ply", "-o", "o.ply"])).outliers == "auto"
+    assert cli.config_from_args(p.parse_args(["in.ply", "-o", "o.ply"])).sampling.outliers == "auto"
     assert (
-        cli._options(p.parse_args(["in.ply", "-o", "o.ply", "--outliers", "off"])).outliers == "off"
+        cli.config_from_args(
+            p.parse_args(["in.ply", "-o", "o.ply", "--outliers", "off"])
+        ).sampling.outliers
+        == "off"
     )
     with pytest.raises(SystemExit):
         p.parse_args(["in.ply", "-o", "o.ply", "--outliers", "on"])

@@ -79,8 +79,8 @@ def sheet(n: int, *, seed: int = 0):
 def test_adaptive_vs_baseline_counts(standins):
     _, pts = sphere(6000)
     pc = PointCloud.from_array(pts)
-    a = R.reconstruct(pc, R.ReconstructOptions(resolution=RES, refine_threshold=None))
-    b = R.reconstruct(pc, R.ReconstructOptions(mode="baseline", resolution=RES))
+    a = R.reconstruct(pc, R.ReconstructConfig.from_flat(resolution=RES, refine_threshold=None))
+    b = R.reconstruct(pc, R.ReconstructConfig.from_flat(mode="baseline", resolution=RES))
     ca, cb = a.report["counts"], b.report["counts"]
     assert cb["queries_filled"] == 0 and ca["queries_filled"] > 0
     # the coarse lattice holds ~1/8 of the fine near-surface sites
@@ -108,7 +108,7 @@ def test_kink_fill_is_closer_to_the_exact_udf_near_the_surface(standins, monkeyp
 
         monkeypatch.setattr(R, "_extract", keep)
         res = R.reconstruct(
-            PointCloud.from_array(pts), R.ReconstructOptions(resolution=RES, fill=rule)
+            PointCloud.from_array(pts), R.ReconstructConfig.from_flat(resolution=RES, fill=rule)
         )
         assert res.report["options"]["fill"] == rule
     grid = Grid.for_resolution(RES)
@@ -128,8 +128,8 @@ def test_refinement_adds_sites_where_sigma_is_high(standins):
     gt = trimesh.creation.box(extents=(0.8, 0.8, 0.8))
     pts, _ = sample_surface(gt.vertices, gt.faces, 8000, seed=0)
     pc = PointCloud.from_array(pts)
-    off = R.reconstruct(pc, R.ReconstructOptions(resolution=RES, refine_threshold=None))
-    on = R.reconstruct(pc, R.ReconstructOptions(resolution=RES, refine_threshold=0.05))
+    off = R.reconstruct(pc, R.ReconstructConfig.from_flat(resolution=RES, refine_threshold=None))
+    on = R.reconstruct(pc, R.ReconstructConfig.from_flat(resolution=RES, refine_threshold=0.05))
     st = on.report["stages"]
     assert st["refined_parents"] > 0 and st["refinement_sites"] > st["refined_parents"]
     assert st["refinement_sites"] <= 26 * st["refined_parents"]
@@ -144,7 +144,7 @@ def test_output_in_input_frame_with_offset(standins):
     big = pts + np.array([512_000.0, 5_400_000.0, 300.0])
     pc = PointCloud.from_array(big)
     assert pc.offset[1] > 5e6
-    res = R.reconstruct(pc, R.ReconstructOptions(resolution=RES))
+    res = R.reconstruct(pc, R.ReconstructConfig.from_flat(resolution=RES))
     centre = np.array([512_003.0, 5_399_998.0, 301.0])
     r = np.linalg.norm(res.vertices - centre, axis=1)
     assert abs(np.median(r) - 2.0) < 0.08
@@ -155,7 +155,7 @@ def test_progress_is_monotone_and_abort_propagates(standins, tmp_path):
     seen = []
     R.reconstruct(
         PointCloud.from_array(pts),
-        R.ReconstructOptions(resolution=32),
+        R.ReconstructConfig.from_flat(resolution=32),
         progress=lambda s, f: seen.append((s, f)),
     )
     fr = [f for _, f in seen]
@@ -171,7 +171,7 @@ def test_progress_is_monotone_and_abort_propagates(standins, tmp_path):
 
     with pytest.raises(Cancel):
         R.reconstruct(
-            PointCloud.from_array(pts), R.ReconstructOptions(resolution=32), progress=abort
+            PointCloud.from_array(pts), R.ReconstructConfig.from_flat(resolution=32), progress=abort
         )
 
 
@@ -179,15 +179,15 @@ def test_bad_inputs(standins, tmp_path):
     with pytest.raises(ValueError, match="mode"):
         R.reconstruct(
             PointCloud.from_array(np.zeros((20, 3)) + np.arange(20)[:, None]),
-            R.ReconstructOptions(mode="fast"),
+            R.ReconstructConfig.from_flat(mode="fast"),
         )
     with pytest.raises(PointCloudError, match="at least"):
         R.reconstruct(PointCloud.from_array(np.random.default_rng(0).normal(size=(5, 3))))
     with pytest.raises(ValueError, match="even"):
-        R.ReconstructOptions(resolution=63).validate()
+        R.ReconstructConfig.from_flat(resolution=63)
     sparse = np.random.default_rng(1).uniform(-1, 1, (30, 3))
     with pytest.raises(R.ReconstructionError, match="sparse"):
-        R.reconstruct(PointCloud.from_array(sparse), R.ReconstructOptions(resolution=128))
+        R.reconstruct(PointCloud.from_array(sparse), R.ReconstructConfig.from_flat(resolution=128))
 
 
 # ----------------------------------------------------------------- end to end (real parts)
@@ -207,7 +207,7 @@ def test_end_to_end_from_files(tmp_path, shape, suffix):
         path.write_bytes(trimesh.PointCloud(pts).export(file_type="ply"))
     else:
         np.savetxt(path, pts)
-    res = R.reconstruct(path, R.ReconstructOptions(resolution=RES, device="cpu"))
+    res = R.reconstruct(path, R.ReconstructConfig.from_flat(resolution=RES, device="cpu"))
     m = mesh_metrics(trimesh.Trimesh(res.vertices, res.faces, process=False), gt, n_samples=20_000)
     assert not m["failed"]
     assert m["cd"] < CD_BOUND, m

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from pipeline.config import ReconstructConfig
 from pipeline.tiling import plan_tiles
 from pipeline.tiling.merge import TileMesh, boundary_edges, clip_to_box, core_box, merge_tiles
 from tests.pipeline.tiling.surfaces import (
@@ -53,7 +54,11 @@ def _chamfer(a, b):
 @pytest.mark.parametrize("shape", [tilted_plane, cylinder], ids=["plane", "cylinder"])
 def test_tiled_equals_untiled_on_the_same_lattice(shape):
     pts, nrm = shape()
-    plan = plan_tiles(np.stack([pts.min(0), pts.max(0)]), voxel=VOXEL, resolution=RES)
+    plan = plan_tiles(
+        np.stack([pts.min(0), pts.max(0)]),
+        voxel=VOXEL,
+        config=ReconstructConfig.from_flat(resolution=RES),
+    )
     assert plan.shape[0] >= 2  # the 3 m surface crosses x borders (and more)
     merged, parts = _tiled(pts, nrm, plan)
     vw, fw = reconstruct_whole(pts, nrm, plan)
@@ -78,7 +83,11 @@ def test_weld_closes_seams_between_slightly_different_tiles(shape):
     """Each tile's vertices moved by independent noise of 0.02 voxel (two tiles'
     optimisers never agree to the last bit): the weld still closes the seams."""
     pts, nrm = shape()
-    plan = plan_tiles(np.stack([pts.min(0), pts.max(0)]), voxel=VOXEL, resolution=RES)
+    plan = plan_tiles(
+        np.stack([pts.min(0), pts.max(0)]),
+        voxel=VOXEL,
+        config=ReconstructConfig.from_flat(resolution=RES),
+    )
     exact, _ = _tiled(pts, nrm, plan)
     merged, _ = _tiled(pts, nrm, plan, jitter=0.02)
     assert merged.info["snapped_vertices"] > 100 and merged.info["split_edges"] > 50
@@ -95,7 +104,11 @@ def test_clip_is_a_partition():
     """Clipping to the half-open cores splits every triangle among the tiles:
     the pieces' areas add up to the mesh's, and each piece is inside its core."""
     pts, nrm = tilted_plane(20_000, seed=3)
-    plan = plan_tiles(np.stack([pts.min(0), pts.max(0)]), voxel=VOXEL, resolution=RES)
+    plan = plan_tiles(
+        np.stack([pts.min(0), pts.max(0)]),
+        voxel=VOXEL,
+        config=ReconstructConfig.from_flat(resolution=RES),
+    )
     v, f = reconstruct_whole(pts, nrm, plan)
     total = 0.0
     for tile in plan.tiles():
@@ -108,7 +121,11 @@ def test_clip_is_a_partition():
 
 
 def test_empty_and_invalid():
-    plan = plan_tiles(np.array([[0, 0, 0], [1, 1, 1.0]]), voxel=VOXEL, resolution=RES)
+    plan = plan_tiles(
+        np.array([[0, 0, 0], [1, 1, 1.0]]),
+        voxel=VOXEL,
+        config=ReconstructConfig.from_flat(resolution=RES),
+    )
     t = plan.tile((0, 0, 0))
     empty = merge_tiles(plan, [TileMesh(t, np.empty((0, 3)), np.empty((0, 3), np.int64))])
     assert len(empty.faces) == 0

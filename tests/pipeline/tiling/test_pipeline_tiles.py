@@ -12,8 +12,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from pipeline.config import ReconstructConfig
 from pipeline.io import PointCloud
-from pipeline.reconstruct import ReconstructOptions, reconstruct
+from pipeline.reconstruct import reconstruct
 from pipeline.tiling.cli import add_tiling_arguments, run_tiled
 from tests.pipeline.tiling.surfaces import cylinder, tilted_plane
 
@@ -40,7 +41,7 @@ def test_tiled_pipeline_matches_untiled(tmp_path):
     args = p.parse_args(
         [str(tmp_path / "plane.npy"), "-o", str(tmp_path / "tiled.ply"), "--voxel", str(VOXEL)]
     )
-    options = ReconstructOptions(resolution=RES, device="cpu")
+    options = ReconstructConfig.from_flat(resolution=RES, device="cpu")
     assert run_tiled(args, options) == 0
     report = json.loads((tmp_path / "tiled.json").read_text())
     assert report["counts"]["tiles"] == 2 and report["plan"]["shape"] == [2, 1, 1]
@@ -58,7 +59,7 @@ def test_tiled_pipeline_matches_untiled(tmp_path):
         n_nonfinite=0,
         n_duplicates=0,
     )
-    whole = reconstruct(cloud, ReconstructOptions(resolution=res, device="cpu"))
+    whole = reconstruct(cloud, ReconstructConfig.from_flat(resolution=res, device="cpu"))
 
     # as accurate as the untiled run (measured 0.43 vs 0.45 voxel)
     assert _plane_residual(tiled.vertices) < 1.25 * _plane_residual(whole.vertices) + 0.05
@@ -89,7 +90,7 @@ def _run_tiled(tmp_path, pts, name):
     args = p.parse_args(
         [str(tmp_path / f"{name}.npy"), "-o", str(tmp_path / f"{name}.ply"), "--voxel", str(VOXEL)]
     )
-    assert run_tiled(args, ReconstructOptions(resolution=RES, device="cpu")) == 0
+    assert run_tiled(args, ReconstructConfig.from_flat(resolution=RES, device="cpu")) == 0
     return json.loads((tmp_path / f"{name}.json").read_text())
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from pipeline.config import ReconstructConfig
 from pipeline.tiling.merge import boundary_edges
 from pipeline.tiling.run import TileError, reconstruct_tiled
 from tests.pipeline.tiling.surfaces import Failing, LatticeMC, tilted_plane
@@ -31,13 +32,17 @@ def test_sequential_and_pool_agree(plane_scan, tmp_path):
     seq = reconstruct_tiled(
         path,
         voxel=VOXEL,
-        resolution=RES,
+        config=ReconstructConfig.from_flat(resolution=RES),
         reconstructor=LatticeMC("plane"),
         progress=lambda s, f: seen.append((s, f)),
         tile_meshes=tmp_path / "tiles",
     )
     pool = reconstruct_tiled(
-        path, voxel=VOXEL, resolution=RES, reconstructor=LatticeMC("plane"), workers=2
+        path,
+        voxel=VOXEL,
+        config=ReconstructConfig.from_flat(resolution=RES),
+        reconstructor=LatticeMC("plane"),
+        workers=2,
     )
     np.testing.assert_array_equal(seq.faces, pool.faces)
     np.testing.assert_array_equal(seq.vertices, pool.vertices)
@@ -73,7 +78,7 @@ def test_failed_tile_is_retried_then_named(plane_scan, tmp_path):
         reconstruct_tiled(
             path,
             voxel=VOXEL,
-            resolution=RES,
+            config=ReconstructConfig.from_flat(resolution=RES),
             reconstructor=Failing("t001_000_000", str(log)),
             retries=2,
         )
@@ -93,7 +98,7 @@ def test_cancel_stops_remaining_tiles(plane_scan, tmp_path):
         reconstruct_tiled(
             path,
             voxel=VOXEL,
-            resolution=RES,
+            config=ReconstructConfig.from_flat(resolution=RES),
             reconstructor=Failing("none", str(log)),
             progress=cancel,
         )

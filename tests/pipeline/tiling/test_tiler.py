@@ -8,6 +8,7 @@ import laspy
 import numpy as np
 import pytest
 
+from pipeline.config import ReconstructConfig
 from pipeline.tiling import ScanSourceError, TileManifest, open_scan, plan_tiles, tile_scan
 from pipeline.tiling.plan import overlap_voxels_for
 
@@ -52,7 +53,7 @@ def test_npy_points_go_to_every_overlapping_tile(tmp_path):
         tmp_path / "scan.npy",
         tmp_path / "tiles",
         voxel=0.02,
-        resolution=64,
+        config=ReconstructConfig.from_flat(resolution=64),
         overlap_voxels=8,
         chunk_size=3_001,
     )
@@ -65,7 +66,11 @@ def test_npy_points_go_to_every_overlapping_tile(tmp_path):
 def test_membership_counts_match_overlap_geometry():
     """A point at distance d < overlap from one core face is in exactly 2 tiles,
     near an edge 4, near a corner 8; deep inside a core 1."""
-    plan = plan_tiles(np.array([[0, 0, 0], [10, 10, 10.0]]), voxel=0.1, resolution=96)
+    plan = plan_tiles(
+        np.array([[0, 0, 0], [10, 10, 10.0]]),
+        voxel=0.1,
+        config=ReconstructConfig.from_flat(resolution=96),
+    )
     c, o = plan.core_size, plan.overlap
     probes = np.array(
         [
@@ -99,7 +104,7 @@ def test_las_and_laz_stream_in_chunks(tmp_path):
             path,
             tmp_path / f"tiles{suffix}",
             voxel=0.03,
-            resolution=48,
+            config=ReconstructConfig.from_flat(resolution=48),
             overlap_voxels=6,
             chunk_size=1_000,
         )
@@ -121,7 +126,12 @@ def test_binary_ply_is_memory_mapped(tmp_path):
     src = open_scan(path)
     assert src.streamed and src.n_points == len(pts)
     m = tile_scan(
-        src, tmp_path / "tiles", voxel=0.03, resolution=48, overlap_voxels=6, chunk_size=777
+        src,
+        tmp_path / "tiles",
+        voxel=0.03,
+        config=ReconstructConfig.from_flat(resolution=48),
+        overlap_voxels=6,
+        chunk_size=777,
     )
     _check(pts, m)
 
@@ -135,7 +145,7 @@ def test_small_buffer_and_nonfinite_rows(tmp_path):
         tmp_path / "scan.npy",
         tmp_path / "tiles",
         voxel=0.03,
-        resolution=48,
+        config=ReconstructConfig.from_flat(resolution=48),
         overlap_voxels=6,
         chunk_size=500,
         buffer_bytes=10_000,
@@ -156,31 +166,69 @@ def test_voxel_from_spacing(tmp_path):
     g = np.stack(np.meshgrid(np.arange(300), np.arange(300), indexing="ij"), -1).reshape(-1, 2)
     pts = np.column_stack([g * 0.01, np.zeros(len(g))])
     np.save(tmp_path / "plane.npy", pts)
-    m = tile_scan(tmp_path / "plane.npy", tmp_path / "tiles", resolution=96)
+    m = tile_scan(
+        tmp_path / "plane.npy",
+        tmp_path / "tiles",
+        config=ReconstructConfig.from_flat(resolution=96),
+    )
     assert m.plan.voxel == pytest.approx(0.015, rel=1e-6)
 
 
 def test_overlap_covers_twice_the_largest_patch_radius():
     # at resolution 256 the pipeline's grid spans 1.04 unit-cube units = 254 voxels
-    ov = overlap_voxels_for(256, r0=0.018, extra_voxels=0)
+    cfg = ReconstructConfig()
+    ov = overlap_voxels_for(cfg, extra_voxels=0)
     assert ov * 1.04 / 254 >= 2 * 1.35 * 0.018
     assert (ov - 1) * 1.04 / 254 < 2 * 1.35 * 0.018
-    assert overlap_voxels_for(256) == ov + 2 == 14
+    assert overlap_voxels_for(cfg) == ov + 2 == 14
     # r0 scales as 256 / R: the same number of voxels at every resolution
-    assert abs(overlap_voxels_for(64, extra_voxels=0) - ov) <= 1
+    assert abs(overlap_voxels_for(cfg.replace(resolution=64), extra_voxels=0) - ov) <= 1
+
+
+@pytest.mark.parametrize("flat", [{"r0": 0.03}, {"s_max": 2.0}, {"r0": 0.03, "s_max": 1.8}])
+def test_tiled_overlap_follows_the_configured_radius(tmp_path, flat):
+    """The tile overlap comes from the run's own r0 and s_max: with r0 = 0.03 it
+    must cover 2 x 1.35 x 0.03 (22 voxels at 256 with the seam allowance), not 14 (the
+    tiler once planned with its own copy of the defaults)."""
+    cfg = ReconstructConfig.from_flat(flat)
+    np.save(tmp_path / "c.npy", _cloud(2000))
+    m = tile_scan(tmp_path / "c.npy", tmp_path / "tiles", voxel=0.02, config=cfg)
+    h = 1.04 / 254  # one voxel, unit-cube units at 256
+    need = 2 * cfg.radius.r0 * max(cfg.radius.s_max, 1.0)
+    assert m.plan.overlap_voxels * h >= need + 2 * h - 1e-12
+    assert m.plan.overlap_voxels > overlap_voxels_for(ReconstructConfig())
+    if flat == {"r0": 0.03}:
+        assert m.plan.overlap_voxels == 22  # 20 for the radius, 2 for the seam smoothing
 
 
 def test_invalid_input(tmp_path):
     with pytest.raises(ValueError, match="voxel"):
         plan_tiles(np.zeros((2, 3)), voxel=0.0)
     with pytest.raises(ValueError, match="core"):
-        plan_tiles(np.zeros((2, 3)), voxel=0.1, resolution=16, overlap_voxels=3)
+        plan_tiles(
+            np.zeros((2, 3)),
+            voxel=0.1,
+            config=ReconstructConfig.from_flat(resolution=16),
+            overlap_voxels=3,
+        )
     with pytest.raises(ScanSourceError, match="no such file"):
         open_scan(tmp_path / "missing.laz")
     np.save(tmp_path / "flat.npy", np.zeros(10))
     with pytest.raises(ScanSourceError, match=r"\(n, >=3\)"):
         open_scan(tmp_path / "flat.npy")
     np.save(tmp_path / "ok.npy", _cloud(100))
-    tile_scan(tmp_path / "ok.npy", tmp_path / "t", voxel=0.1, resolution=32, overlap_voxels=4)
+    tile_scan(
+        tmp_path / "ok.npy",
+        tmp_path / "t",
+        voxel=0.1,
+        config=ReconstructConfig.from_flat(resolution=32),
+        overlap_voxels=4,
+    )
     with pytest.raises(FileExistsError):
-        tile_scan(tmp_path / "ok.npy", tmp_path / "t", voxel=0.1, resolution=32, overlap_voxels=4)
+        tile_scan(
+            tmp_path / "ok.npy",
+            tmp_path / "t",
+            voxel=0.1,
+            config=ReconstructConfig.from_flat(resolution=32),
+            overlap_voxels=4,
+        )
