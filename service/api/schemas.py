@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from core.jobs import JobRecord
+from core.jobs import JobRecord, JobState
 
 MeshFormat = Literal["ply", "obj", "glb"]
 
@@ -70,7 +70,7 @@ class JobPublic(BaseModel):
                 url = f"{base}/v1/jobs/{rec.id}/report"
             arts.append(ArtifactPublic(name=a.name, kind=a.kind, bytes=a.bytes, url=url))
         data["artifacts"] = arts
-        if live and rec.state == "running":
+        if live and rec.state == JobState.RUNNING:
             data["stage"] = live.get("stage", data["stage"])
             data["progress"] = round(100.0 * float(live.get("progress", 0.0)), 1)
         return cls(**data)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from fastapi import HTTPException
 
-from core.jobs import MESH_FORMATS, TERMINAL, InputFile, JobRecord
+from core.jobs import MESH_FORMATS, TERMINAL, InputFile, JobRecord, JobState
 
 from ..deps import Services
 
@@ -101,7 +101,7 @@ def get_record(services: Services, tenant: str, job_id: str) -> JobRecord:
 
 
 def require_succeeded(rec: JobRecord) -> None:
-    if rec.state != "succeeded":
+    if rec.state != JobState.SUCCEEDED:
         raise HTTPException(409, f"job {rec.id} is {rec.state}, not succeeded: no mesh yet")
 
 

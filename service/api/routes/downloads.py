@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import StreamingResponse
 from zipstream import ZipStream
 
-from core.jobs import JobRecord
+from core.jobs import JobRecord, JobState
 from core.storage import Storage
 
 from ..deps import ServicesDep, TenantDep
@@ -46,7 +46,7 @@ def bulk_download(
             rec = services.store.get(tenant, job_id)
             if rec is None:
                 missing.append(job_id)
-            elif rec.state != "succeeded":
+            elif rec.state != JobState.SUCCEEDED:
                 unfinished.append(f"{job_id} ({rec.state})")
             else:
                 recs.append(rec)
@@ -59,7 +59,7 @@ def bulk_download(
         cursor = None
         while True:
             page, cursor = services.store.list(
-                tenant, tag=body.tag, state="succeeded", cursor=cursor, limit=200
+                tenant, tag=body.tag, state=JobState.SUCCEEDED, cursor=cursor, limit=200
             )
             recs += [r for r in page if r.id not in seen]
             if cursor is None or len(recs) > MAX_JOBS:

@@ -9,7 +9,9 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, RedirectResponse, Response, StreamingResponse
 
-from core.jobs import TERMINAL, InputFile, JobRecord, new_job_id
+from core import lifecycle
+from core.jobs import InputFile, JobRecord, JobState, new_job_id
+from core.lifecycle import Event, TransitionRefused
 
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
 from ...validation import InvalidUpload, validate_mesh, validate_scan
@@ -64,7 +66,7 @@ _FORM_SCHEMA = {
 
 def public(services: Services, rec: JobRecord) -> JobPublic:
     live = None
-    if rec.state == "running":
+    if rec.state == JobState.RUNNING:
         try:
             live = services.live.get_progress(rec.id)
         except Exception:  # Redis down: the record still answers
@@ -169,13 +171,7 @@ def _save_and_enqueue(services: Services, rec: JobRecord) -> None:
     try:
         services.enqueue(rec.tenant, rec.id)
     except Exception as exc:
-        from core.jobs import now_iso
-
-        rec.state, rec.error, rec.finished_at = (
-            "failed",
-            f"could not queue the job: {exc}",
-            now_iso(),
-        )
+        lifecycle.apply(rec, Event.FAIL, error=f"could not queue the job: {exc}")
         services.store.save(rec)
         raise HTTPException(503, f"the job queue is unavailable ({exc}); retry later") from exc
 
@@ -184,7 +180,7 @@ def _save_and_enqueue(services: Services, rec: JobRecord) -> None:
 def list_jobs(
     services: ServicesDep,
     tenant: TenantDep,
-    state: Literal["queued", "running", "succeeded", "failed", "cancelled"] | None = None,
+    state: JobState | None = None,
     tag: str | None = None,
     name: str | None = None,
     cursor: str | None = Query(None, description="next_cursor of the previous page"),
@@ -297,25 +293,13 @@ def get_report(job_id: str, services: ServicesDep, tenant: TenantDep) -> Respons
 )
 def cancel_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     get_record(services, tenant, job_id)
-    services.live.request_cancel(job_id)
-
-    def change(r: JobRecord):
-        if r.state in TERMINAL:
-            return False
-        r.cancel_requested = True
-        if r.state == "queued":
-            r.state, r.stage = "cancelled", "cancelled"
-            r.error = "cancelled before it started"
-            from core.jobs import now_iso
-
-            r.finished_at = now_iso()
-        return r
-
-    rec = services.store.update(tenant, job_id, change)
+    services.live.request_cancel(job_id)  # first: a running worker polls this flag
+    try:
+        rec = services.store.update(tenant, job_id, lambda r: r if lifecycle.cancel(r) else False)
+    except TransitionRefused as exc:
+        raise HTTPException(409, str(exc)) from None
     if rec is None:
         raise HTTPException(404, f"no job {job_id!r}")
-    if rec.state in TERMINAL and not rec.cancel_requested:
-        raise HTTPException(409, f"job {job_id} is already {rec.state}")
     return public(services, rec)
 
 
@@ -337,24 +321,12 @@ def delete_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> Respons
 )
 def retry_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     get_record(services, tenant, job_id)
-    flag = {}
-
-    def change(r: JobRecord):
-        if r.state not in ("failed", "cancelled"):
-            return False
-        r.state, r.stage, r.progress = "queued", "queued", 0.0
-        r.error, r.cancel_requested = None, False
-        r.started_at = r.finished_at = None
-        flag["ok"] = True
-        return r
-
-    services.live.clear_cancel(job_id)
-    rec = services.store.update(tenant, job_id, change)
+    try:
+        rec = services.store.update(tenant, job_id, lifecycle.retry)
+    except TransitionRefused as exc:  # refused: nothing changed, a pending cancel included
+        raise HTTPException(409, str(exc)) from None
     if rec is None:
         raise HTTPException(404, f"no job {job_id!r}")
-    if not flag:
-        raise HTTPException(
-            409, f"only failed or cancelled jobs can be retried; this one is {rec.state}"
-        )
+    services.live.clear_cancel(job_id)  # before queueing, so the new run does not see it
     services.enqueue(tenant, job_id)
     return public(services, rec)
