@@ -33,7 +33,7 @@ def test_bad_voxel_and_missing_file_exit_2(tmp_path, capsys):
     assert (
         main(["reconstruct", str(tmp_path / "p.npy"), "-o", out, "--voxel", "-1", "--quiet"]) == 2
     )
-    assert "--voxel must be >= 0" in capsys.readouterr().err
+    assert "voxel must be a finite positive length" in capsys.readouterr().err
     missing = str(tmp_path / "none.laz")
     assert main(["reconstruct", missing, "-o", out, "--voxel", "0.02", "--quiet"]) == 2
     assert "no such file" in capsys.readouterr().err
