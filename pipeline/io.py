@@ -272,9 +272,97 @@ def _why_unknown(head: bytes, name: str) -> str:
 # --------------------------------------------------------------------------- readers
 
 
+#: Bytes per PLY scalar type (both spellings of the spec).
+_PLY_SIZES = {
+    **dict.fromkeys(("char", "int8", "uchar", "uint8"), 1),
+    **dict.fromkeys(("short", "int16", "ushort", "uint16"), 2),
+    **dict.fromkeys(("int", "int32", "uint", "uint32", "float", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+#: A header larger than this is not a header (no reader reads past it).
+_MAX_HEADER = 1 << 20
+
+
+def _header_lines(path: Path, last: bytes) -> tuple[list[str], int]:
+    """The header lines of a PLY/PCD file up to the line starting with ``last``,
+    and the byte offset of the body; a header that never ends is an error."""
+    lines: list[str] = []
+    with open(path, "rb") as fh:
+        while True:
+            line = fh.readline(_MAX_HEADER)
+            if not line or fh.tell() > _MAX_HEADER:
+                raise PointCloudError(
+                    f"{path.name}: the header has no {last.decode()!r} line (truncated header?)"
+                )
+            text = line.decode("ascii", errors="replace").strip()
+            lines.append(text)
+            if text.lower().startswith(last.decode().lower()):
+                return lines, fh.tell()
+
+
+def _check_ply_header(path: Path) -> int:
+    """The vertex count of a PLY header, after checking the body can hold it.
+
+    ASCII: one line per element record, so the body needs at least as many
+    lines as the elements' counts add up to. Binary: every record of the vertex
+    element (and of the elements before it) has a fixed or least size, so the
+    body needs at least their sum. A file short of that is truncated; refusing it
+    here also keeps a lying count from allocating anything.
+    """
+    lines, start = _header_lines(path, b"end_header")
+    fmt = "ascii"
+    elements: list[list] = []  # [name, count, least record bytes]
+    for ln in lines:
+        parts = ln.split()
+        if not parts:
+            continue
+        if parts[0] == "format" and len(parts) > 1:
+            fmt = parts[1]
+        elif parts[0] == "element" and len(parts) == 3:
+            try:
+                elements.append([parts[1], int(parts[2]), 0])
+            except ValueError:
+                raise PointCloudError(f"{path.name}: bad PLY element line {ln!r}") from None
+        elif parts[0] == "property" and elements and len(parts) >= 3:
+            kind = parts[2] if parts[1] == "list" else parts[1]  # a list's count type
+            size = _PLY_SIZES.get(kind)
+            if size is None:
+                raise PointCloudError(f"{path.name}: unknown PLY property type {kind!r}")
+            elements[-1][2] += size
+    vertex = next((e for e in elements if e[0] == "vertex"), None)
+    if vertex is None:
+        raise PointCloudError(f"{path.name}: the PLY header has no vertex element")
+    if vertex[1] < 0 or any(e[1] < 0 for e in elements):
+        raise PointCloudError(f"{path.name}: negative element count in the PLY header")
+    body = path.stat().st_size - start
+    if fmt == "ascii":
+        needed = sum(e[1] for e in elements)
+        with open(path, "rb") as fh:
+            fh.seek(start)
+            data = fh.read()
+        have = data.count(b"\n") + (0 if data.endswith(b"\n") or not data else 1)
+        if have < needed:
+            raise PointCloudError(
+                f"{path.name}: truncated PLY: the header says {vertex[1]} vertices "
+                f"({needed} records in all), the body has {have} lines"
+            )
+    else:
+        upto = elements[: elements.index(vertex) + 1]
+        needed = sum(e[1] * e[2] for e in elements)
+        if needed > body:
+            least_v = sum(e[1] * e[2] for e in upto)
+            raise PointCloudError(
+                f"{path.name}: truncated PLY: the header says {vertex[1]} vertices of "
+                f"{vertex[2]} bytes ({needed} bytes at least in all, {least_v} up to the "
+                f"vertices), the body has {body} bytes"
+            )
+    return vertex[1]
+
+
 def _read_ply(path: Path) -> np.ndarray:
     import trimesh
 
+    expected = _check_ply_header(path)
     geom = trimesh.load(path, file_type="ply", process=False, force=None)
     if isinstance(geom, trimesh.Scene):
         parts = [g.vertices for g in geom.geometry.values() if hasattr(g, "vertices")]
@@ -283,6 +371,10 @@ def _read_ply(path: Path) -> np.ndarray:
         verts = getattr(geom, "vertices", None)
         if verts is None:
             raise PointCloudError(f"{path.name}: the PLY file has no vertex element")
+    if len(verts) != expected:
+        raise PointCloudError(
+            f"{path.name}: PLY header says {expected} vertices, the body holds {len(verts)}"
+        )
     return np.asarray(verts, dtype=np.float64)
 
 
@@ -335,6 +427,22 @@ def _numeric_line(line: str) -> bool:
 
 
 def _read_npy(path: Path) -> np.ndarray:
+    fmt = np.lib.format
+    with open(path, "rb") as fh:
+        version = fmt.read_magic(fh)
+        # v3 differs from v2 only by a UTF-8 header, which no numeric dtype needs
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = read(fh)
+        start = fh.tell()
+    if dtype.hasobject:
+        raise PointCloudError(f"{path.name}: the NPY file holds Python objects (refused)")
+    needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    body = path.stat().st_size - start
+    if needed > body:
+        raise PointCloudError(
+            f"{path.name}: truncated NPY: the header says shape {shape} of {dtype} "
+            f"({needed} bytes), the file holds {body} bytes after its header"
+        )
     arr = np.load(path, allow_pickle=False)
     if arr.dtype.names:
         names = {n.lower(): n for n in arr.dtype.names}
@@ -346,35 +454,165 @@ def _read_npy(path: Path) -> np.ndarray:
     return arr[:, :3]
 
 
+#: PCD TYPE/SIZE -> numpy kind.
+_PCD_KINDS = {"F": "f", "I": "i", "U": "u"}
+#: LZF never expands a run by more than about 88x (a 3-byte back reference of
+#: at most 264 bytes): a binary_compressed header claiming more is a lie.
+_LZF_MAX_RATIO = 100
+
+
+@dataclass(frozen=True)
+class _PcdHeader:
+    fields: list[str]
+    dtype: np.dtype  # one record, fields in file order (COUNT > 1 as sub-arrays)
+    points: int
+    data: str  # ascii, binary or binary_compressed
+    start: int  # byte offset of the body
+
+    @property
+    def columns(self) -> int:
+        """Values per ASCII line: the COUNTs added up."""
+        return sum(int(np.prod(self.dtype[f].shape or (1,))) for f in self.fields)
+
+
+def _pcd_header(path: Path) -> _PcdHeader:
+    """Parse and check a PCD header (PCL's rules: WIDTH x HEIGHT = POINTS)."""
+    lines, start = _header_lines(path, b"DATA")
+    head: dict[str, list[str]] = {}
+    for ln in lines:
+        parts = ln.split()
+        if parts and not parts[0].startswith("#"):
+            head[parts[0].upper()] = parts[1:]
+    name = path.name
+    fields = head.get("FIELDS", [])
+    n = len(fields)
+    sizes, types = head.get("SIZE", []), head.get("TYPE", [])
+    counts = head.get("COUNT", ["1"] * n)
+    if not n or not len(sizes) == len(types) == len(counts) == n:
+        raise PointCloudError(
+            f"{name}: PCD header FIELDS/SIZE/TYPE/COUNT disagree "
+            f"({n} fields, {len(sizes)} sizes, {len(types)} types, {len(counts)} counts)"
+        )
+    if not all(f in fields for f in ("x", "y", "z")):
+        raise PointCloudError(f"{name}: PCD fields {fields} lack x, y, z")
+    try:
+        width, height = int(head["WIDTH"][0]), int(head.get("HEIGHT", ["1"])[0])
+        points = int(head["POINTS"][0]) if "POINTS" in head else width * height
+        dtype = np.dtype(
+            [
+                (f, f"<{_PCD_KINDS[t.upper()]}{int(s)}", (int(c),) if int(c) > 1 else ())
+                for f, s, t, c in zip(fields, sizes, types, counts, strict=True)
+            ]
+        )
+    except (KeyError, IndexError, ValueError, TypeError) as exc:
+        raise PointCloudError(f"{name}: bad PCD header ({exc})") from None
+    if points < 0 or width * height != points:
+        raise PointCloudError(
+            f"{name}: PCD header says WIDTH x HEIGHT = {width} x {height} but POINTS {points}"
+        )
+    data = (head.get("DATA") or ["?"])[0].lower()
+    if data not in ("ascii", "binary", "binary_compressed"):
+        raise PointCloudError(f"{name}: unknown PCD DATA {data!r}")
+    return _PcdHeader(fields, dtype, points, data, start)
+
+
 def _read_pcd(path: Path) -> np.ndarray:
+    """ASCII (values split on any run of spaces/tabs, as PCL does), binary, and
+    binary_compressed PCD; the body is checked against the header's POINTS
+    before anything is allocated for it."""
+    h = _pcd_header(path)
+    name = path.name
+    body = path.stat().st_size - h.start
+    if h.data == "ascii":
+        cols = h.columns
+        if h.points * cols * 2 > body + 1:  # each value takes at least "0 "
+            raise PointCloudError(
+                f"{name}: truncated PCD: the header says {h.points} points of {cols} values, "
+                f"the body has {body} bytes"
+            )
+        with open(path, "rb") as fh:
+            fh.seek(h.start)
+            text = fh.read().decode("ascii", errors="strict")
+        rows = [ln for ln in text.splitlines() if ln.strip()]
+        if len(rows) != h.points:
+            raise PointCloudError(
+                f"{name}: PCD header says {h.points} points, the data holds {len(rows)} "
+                "rows (truncated?)"
+            )
+        values = " ".join(rows).split()
+        if len(values) != h.points * cols:
+            raise PointCloudError(f"{name}: PCD rows do not all have {cols} values")
+        try:
+            table = np.array(values, dtype=np.float64).reshape(h.points, cols)
+        except ValueError as exc:
+            raise PointCloudError(f"{name}: non-numeric value in the PCD body ({exc})") from None
+        offsets = np.cumsum([0] + [int(np.prod(h.dtype[f].shape or (1,))) for f in h.fields])
+        return np.stack([table[:, offsets[h.fields.index(k)]] for k in "xyz"], axis=1)
+    needed = h.points * h.dtype.itemsize
+    if h.data == "binary":
+        if needed > body:
+            raise PointCloudError(
+                f"{name}: truncated PCD: the header says {h.points} points of "
+                f"{h.dtype.itemsize} bytes ({needed}), the body has {body} bytes"
+            )
+        with open(path, "rb") as fh:
+            fh.seek(h.start)
+            rec = np.frombuffer(fh.read(needed), dtype=h.dtype, count=h.points)
+        return np.stack([rec[k].astype(np.float64) for k in "xyz"], axis=1)
+    import struct
+
     import pypcd4
 
-    pc = pypcd4.PointCloud.from_path(path)
-    fields = pc.fields
-    if not all(f in fields for f in ("x", "y", "z")):
-        raise PointCloudError(f"{path.name}: PCD fields {list(fields)} lack x, y, z")
-    xyz = pc.numpy(("x", "y", "z"))
-    expected = int(pc.metadata.points)
-    if len(xyz) != expected:
+    with open(path, "rb") as fh:
+        fh.seek(h.start)
+        sizes = fh.read(8)
+    if len(sizes) < 8:
+        raise PointCloudError(f"{name}: truncated PCD: no compressed-size record")
+    packed, unpacked = struct.unpack("<II", sizes)
+    if unpacked != needed or packed > body - 8 or unpacked > _LZF_MAX_RATIO * max(packed, 1):
         raise PointCloudError(
-            f"{path.name}: PCD header says {expected} points, the data holds {len(xyz)} (truncated?)"
+            f"{name}: bad binary_compressed PCD: the header says {h.points} points "
+            f"({needed} bytes), the body claims {packed} compressed -> {unpacked} bytes "
+            f"and has {body - 8}"
         )
-    return xyz
+    pc = pypcd4.PointCloud.from_path(path)
+    return pc.numpy(("x", "y", "z"))
+
+
+#: A LAZ file holds at least this many bytes per this many points' raw records
+#: (LAZ reaches 5-20x on real data; a header claiming far more is a lie).
+_LAZ_MAX_RATIO = 256
 
 
 def _read_las(path: Path) -> np.ndarray:
+    """LAS/LAZ: the header's point count is checked against the file size before
+    the points are read, and the coordinates are the header's integer records
+    scaled: ``X * scale + offset`` per axis (what the header says, in float64)."""
     import laspy
 
+    name = path.name
     with laspy.open(path) as reader:
-        expected = int(reader.header.point_count)
+        hdr = reader.header
+        expected = int(hdr.point_count)
+        record = int(hdr.point_format.size)
+        body = path.stat().st_size - int(hdr.offset_to_point_data)
+        compressed = bool(getattr(hdr, "are_points_compressed", False)) or path.suffix == ".laz"
+        limit = body * _LAZ_MAX_RATIO if compressed else body
+        if expected * record > limit:
+            raise PointCloudError(
+                f"{name}: {'LAZ' if compressed else 'LAS'} header says {expected} points of "
+                f"{record} bytes ({expected * record} bytes), the file holds {max(body, 0)} "
+                "bytes of point data (truncated or a bad header)"
+            )
         las = reader.read()
     n = len(las.points)
     if n != expected:
         raise PointCloudError(
-            f"{path.name}: LAS header says {expected} points, the file holds {n} (truncated?)"
+            f"{name}: LAS header says {expected} points, the file holds {n} (truncated?)"
         )
-    # scaled float64 (X * scale + offset): ~1e-9 relative error, well under a mm in UTM
-    return np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+    scales, offsets = np.asarray(hdr.scales, np.float64), np.asarray(hdr.offsets, np.float64)
+    raw = np.stack([np.asarray(las.X), np.asarray(las.Y), np.asarray(las.Z)], axis=1)
+    return raw.astype(np.float64) * scales + offsets
 
 
 def _read_e57(path: Path) -> np.ndarray:
@@ -382,6 +620,12 @@ def _read_e57(path: Path) -> np.ndarray:
 
     e57 = pye57.E57(str(path))
     try:
+        claimed = sum(int(e57.get_header(i).point_count) for i in range(e57.scan_count))
+        if claimed > 8 * path.stat().st_size:  # under a bit per point: not a real file
+            raise PointCloudError(
+                f"{path.name}: E57 header says {claimed} points, the file has only "
+                f"{path.stat().st_size} bytes (truncated or a bad header)"
+            )
         parts = []
         for i in range(e57.scan_count):
             scan = e57.read_scan(i, ignore_missing_fields=True)

@@ -209,3 +209,162 @@ def test_sniff_format():
     assert sniff_format(b"\x00\x01\x02", "p.bin") == "kitti-bin"
     assert sniff_format(b"\x00\x01\x02", "p.xyz") is None
     assert sniff_format(b"hello", None) is None
+
+
+# ---------------------------------------------------------------- files vs their own headers
+
+_PCD_HEAD = (
+    "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {fields}\n"
+    "SIZE {sizes}\nTYPE {types}\nCOUNT {counts}\nWIDTH {n}\nHEIGHT 1\n"
+    "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n"
+)
+
+
+def _pcd_head(n: int, *, points: int | None = None, data: str = "ascii", extra: int = 0) -> str:
+    fields = ["x", "y", "z"] + ["intensity", "ring"][:extra]
+    return _PCD_HEAD.format(
+        fields=" ".join(fields),
+        sizes=" ".join(["4"] * len(fields)),
+        types=" ".join(["F"] * len(fields)),
+        counts=" ".join(["1"] * len(fields)),
+        n=n,
+        points=n if points is None else points,
+        data=data,
+    )
+
+
+def test_pcldata_ascii_pcd_with_runs_of_spaces(tmp_path):
+    """pcldata's ASCII PCDs pad columns with runs of spaces (PCL splits on any
+    whitespace run); pypcd4's loadtxt(delimiter=" ") saw 17 columns in
+    ``72.250        -18.179        0.850``."""
+    rows = [
+        "72.250        -18.179        0.850",
+        "72.500\t-18.000\t0.900",
+        "  73.125   \t -17.5  \t  1.25   ",
+    ]
+    (tmp_path / "p.pcd").write_text(_pcd_head(3) + "\n".join(rows) + "\n")
+    got = read_points(tmp_path / "p.pcd")
+    want = [[72.25, -18.179, 0.85], [72.5, -18.0, 0.9], [73.125, -17.5, 1.25]]
+    _check(got, np.array(want), "pcd")
+    # extra fields (intensity, ring) after x y z, spaces and tabs mixed
+    rows = ["1.5     2.5\t\t3.5     17     4", "-1   -2   -3   0.5\t2"]
+    (tmp_path / "q.pcd").write_text(_pcd_head(2, extra=2) + "\n".join(rows) + "\n")
+    _check(read_points(tmp_path / "q.pcd"), np.array([[1.5, 2.5, 3.5], [-1, -2, -3]]), "pcd")
+
+
+def test_pcd_x_y_z_found_after_other_fields(tmp_path):
+    head = _PCD_HEAD.format(
+        fields="intensity normal x y z", sizes="4 4 4 4 4", types="F F F F F",
+        counts="1 3 1 1 1", n=2, points=2, data="ascii",
+    )  # fmt: skip
+    rows = ["9  0 0 1  1 2 3", "8  0 1 0  4 5 6"]
+    (tmp_path / "f.pcd").write_text(head + "\n".join(rows) + "\n")
+    _check(read_points(tmp_path / "f.pcd"), np.array([[1.0, 2, 3], [4, 5, 6]]), "pcd")
+
+
+def test_pcd_counts_against_its_header(tmp_path, cloud):
+    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in cloud[:10]) + "\n"
+    (tmp_path / "wh.pcd").write_text(_pcd_head(10, points=12) + body)
+    with pytest.raises(PointCloudError, match=r"wh.pcd.*WIDTH x HEIGHT"):
+        read_points(tmp_path / "wh.pcd")
+    (tmp_path / "short.pcd").write_text(_pcd_head(12) + body)
+    with pytest.raises(PointCloudError, match=r"short.pcd.*12 points.*10 rows"):
+        read_points(tmp_path / "short.pcd")
+    (tmp_path / "huge.pcd").write_text(_pcd_head(10**11) + body)
+    with pytest.raises(PointCloudError, match=r"huge.pcd.*truncated"):
+        read_points(tmp_path / "huge.pcd")
+
+
+def test_binary_pcd_shorter_than_its_header_is_refused(tmp_path, cloud):
+    rec = cloud.astype("<f4").tobytes()
+    (tmp_path / "ok.pcd").write_bytes(_pcd_head(len(cloud), data="binary").encode() + rec)
+    _check(read_points(tmp_path / "ok.pcd"), cloud, "pcd", atol=1e-6)
+    head = _pcd_head(10**11, data="binary").encode()
+    (tmp_path / "huge.pcd").write_bytes(head + rec)
+    with pytest.raises(PointCloudError, match=r"huge.pcd.*truncated.*100000000000 points"):
+        read_points(tmp_path / "huge.pcd")
+
+
+def test_binary_compressed_pcd_with_a_lying_size_is_refused(tmp_path, cloud):
+    import struct
+
+    head = _pcd_head(10**9, data="binary_compressed").encode()
+    # claims 12 GB unpacked from 100 bytes: refused before any buffer is made
+    (tmp_path / "lzf.pcd").write_bytes(head + struct.pack("<II", 100, 2**32 - 1) + b"\0" * 100)
+    with pytest.raises(PointCloudError, match=r"lzf.pcd.*binary_compressed"):
+        read_points(tmp_path / "lzf.pcd")
+
+
+def _ply_head(fmt: str, n: int, faces: int = 0) -> bytes:
+    head = f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty float x\nproperty float y\n"
+    head += "property float z\n"
+    if faces:
+        head += f"element face {faces}\nproperty list uchar int vertex_indices\n"
+    return (head + "end_header\n").encode()
+
+
+def test_ascii_ply_with_fewer_rows_than_its_header_is_truncated(tmp_path, cloud):
+    rows = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in np.resize(cloud, (1000, 3)))
+    (tmp_path / "a.ply").write_bytes(_ply_head("ascii", 5000) + rows.encode() + b"\n")
+    with pytest.raises(PointCloudError, match=r"a.ply.*truncated.*5000 vertices.*1000 lines"):
+        read_points(tmp_path / "a.ply")
+    (tmp_path / "ok.ply").write_bytes(_ply_head("ascii", 1000) + rows.encode() + b"\n")
+    assert read_points(tmp_path / "ok.ply").n_read == 1000
+
+
+def test_binary_ply_shorter_than_count_x_stride_is_truncated(tmp_path, cloud):
+    rec = cloud.astype("<f4").tobytes()
+    (tmp_path / "b.ply").write_bytes(_ply_head("binary_little_endian", len(cloud) + 1) + rec)
+    with pytest.raises(PointCloudError, match=r"b.ply.*truncated.*201 vertices of 12 bytes"):
+        read_points(tmp_path / "b.ply")
+    (tmp_path / "h.ply").write_bytes(_ply_head("binary_little_endian", 10**11) + rec)
+    with pytest.raises(PointCloudError, match=r"h.ply.*truncated"):
+        read_points(tmp_path / "h.ply")
+    # faces after the vertices count too: 10 faces need at least 10 x 13 bytes
+    (tmp_path / "f.ply").write_bytes(_ply_head("binary_little_endian", len(cloud), 10) + rec)
+    with pytest.raises(PointCloudError, match=r"f.ply.*truncated"):
+        read_points(tmp_path / "f.ply")
+
+
+def test_las_scale_and_offset_from_the_header(tmp_path):
+    """x = X * scale + offset, per axis, with the header's numbers."""
+    import laspy
+
+    hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.scales = [0.01, 0.02, 0.5]
+    hdr.offsets = [500_000.0, 5_400_000.0, 100.0]
+    las = laspy.LasData(hdr)
+    ints = np.array([[0, 0, 0], [100, 200, 3], [-7, 12345, -4]], dtype=np.int32)
+    las.X, las.Y, las.Z = ints.T
+    las.write(tmp_path / "s.las")
+    raw = laspy.read(tmp_path / "s.las")
+    np.testing.assert_array_equal(np.stack([raw.X, raw.Y, raw.Z], axis=1), ints)  # as stored
+    pc = read_points(tmp_path / "s.las")
+    want = ints * [0.01, 0.02, 0.5] + [500_000.0, 5_400_000.0, 100.0]
+    np.testing.assert_allclose(pc.points + pc.offset, want, rtol=0, atol=1e-9)
+
+
+def test_las_claiming_more_points_than_the_file_holds_is_refused(tmp_path, cloud):
+    """A 2^32-1 point count in a few-KB file: refused from the header, never a MemoryError."""
+    import laspy
+
+    las = laspy.create(point_format=3, file_version="1.2")
+    las.x, las.y, las.z = (cloud * 100).T
+    las.write(tmp_path / "c.las")
+    data = bytearray((tmp_path / "c.las").read_bytes())
+    data[107:111] = (2**32 - 1).to_bytes(4, "little")  # legacy number of point records
+    (tmp_path / "c.las").write_bytes(bytes(data))
+    with pytest.raises(PointCloudError, match=r"c.las.*4294967295 points"):
+        read_points(tmp_path / "c.las")
+
+
+def test_npy_header_shape_beyond_the_file_is_refused(tmp_path, cloud):
+    import io
+
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        head, {"descr": "<f8", "fortran_order": False, "shape": (10**11, 3)}
+    )
+    (tmp_path / "n.npy").write_bytes(head.getvalue() + cloud.tobytes())
+    with pytest.raises(PointCloudError, match=r"n.npy.*truncated.*100000000000"):
+        read_points(tmp_path / "n.npy")
