@@ -10,6 +10,8 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from pipeline.config import ConfigError, Mode, check_resolution
+
 
 class Settings(BaseSettings):
     """Every knob of the API and the worker; docs/service.md lists them with defaults.
@@ -56,7 +58,7 @@ class Settings(BaseSettings):
     key_cache_s: float = 5.0
 
     # reconstruction defaults
-    default_mode: Literal["adaptive", "baseline"] = "adaptive"
+    default_mode: Mode = Mode.ADAPTIVE  # the pipeline's modes
     default_resolution: int = 256
     max_resolution: int = 512
     device: str = "auto"
@@ -89,6 +91,10 @@ class Settings(BaseSettings):
                 val = getattr(self, name)
                 if val in ("changethis",):
                     raise ValueError(f"GEOLA_{name.upper()} must be changed from {val!r}")
+        try:  # the pipeline's rule, so a job that takes the default runs
+            check_resolution(self.default_resolution, maximum=self.max_resolution)
+        except ConfigError as exc:
+            raise ValueError(f"GEOLA_DEFAULT_RESOLUTION: {exc}") from None
         if self.visibility_timeout_s <= self.job_time_limit_s:
             raise ValueError(
                 "GEOLA_VISIBILITY_TIMEOUT_S must exceed GEOLA_JOB_TIME_LIMIT_S, or a long job "

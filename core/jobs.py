@@ -33,9 +33,22 @@ class JobState(StrEnum):
 #: The states a job ends in (everything but queued and running).
 TERMINAL: frozenset[JobState] = frozenset(JobState) - {JobState.QUEUED, JobState.RUNNING}
 MESH_FORMATS = ("ply", "obj", "glb")
+#: Content type of a stored output by suffix (uploads by the worker, downloads by the API).
+CONTENT_TYPES = {
+    ".ply": "application/octet-stream",
+    ".obj": "text/plain",
+    ".glb": "model/gltf-binary",
+    ".json": "application/json",
+}
 _TENANT_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 _ID_RE = re.compile(r"^[0-9a-f]{20}$")
 _ID_EPOCH_MAX = 16**12 - 1
+
+
+def content_type(name: str) -> str:
+    """The content type of an output named ``name`` (octet-stream when unknown)."""
+    suffix = "." + name.rsplit(".", 1)[-1].lower() if "." in name else ""
+    return CONTENT_TYPES.get(suffix, "application/octet-stream")
 
 
 def now_iso() -> str:

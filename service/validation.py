@@ -55,7 +55,9 @@ def validate_mesh(path: str | Path, *, filename: str, size: int) -> int:
         raise InvalidUpload(f"{filename}: the GT mesh file is empty")
     suffix = Path(filename).suffix.lower()
     if suffix not in READABLE_MESH_SUFFIXES:
-        raise InvalidUpload(f"{filename}: GT mesh must be one of {', '.join(READABLE_MESH_SUFFIXES)}")
+        raise InvalidUpload(
+            f"{filename}: GT mesh must be one of {', '.join(READABLE_MESH_SUFFIXES)}"
+        )
     try:
         mesh = trimesh.load(path, file_type=suffix.lstrip("."), force="mesh", process=False)
     except Exception as exc:

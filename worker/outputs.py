@@ -4,7 +4,8 @@
 :class:`~pipeline.config.ReconstructConfig`, once per task (the API validated
 them with the same rules, so a record it saved always converts).
 :func:`store_outputs` writes the meshes in the job's formats, any extra files
-and the report under the job's prefix, with one content-type table.
+and the report under the job's prefix, with one content-type table
+(:data:`core.jobs.CONTENT_TYPES`, which the API's downloads use too).
 """
 
 from __future__ import annotations
@@ -16,36 +17,20 @@ from typing import Any
 
 import numpy as np
 
-from core.jobs import Artifact, JobRecord
-from pipeline.config import ReconstructConfig
+from core.jobs import Artifact, JobRecord, content_type
+from pipeline.config import OPTIONS, ReconstructConfig
 from pipeline.jsonutil import jsonable
-
-#: Content type of a stored output, by suffix (anything else: octet-stream).
-CONTENT_TYPES = {
-    ".ply": "application/octet-stream",
-    ".obj": "text/plain",
-    ".glb": "model/gltf-binary",
-    ".json": "application/json",
-    ".npz": "application/octet-stream",
-    ".npy": "application/octet-stream",
-}
-
-
-def content_type(name: str) -> str:
-    return CONTENT_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
 
 
 def job_config(rec: JobRecord, settings: Any) -> ReconstructConfig:
-    """The pipeline config of a job: its mode and resolution (or the service's
-    defaults) on this worker's device and weights. Tiling-only options (voxel,
-    tile_meshes) are not pipeline options and stay out."""
+    """The pipeline config of a job: its public options (mode and resolution, or
+    the service's defaults) on this worker's device and weights. Tiling-only
+    options (voxel, tile_meshes) are not pipeline options and stay out."""
+    flat = {k: v for k, v in rec.options.items() if k in OPTIONS and OPTIONS[k].public}
+    flat.setdefault("mode", settings.default_mode)
+    flat.setdefault("resolution", settings.default_resolution)
     return ReconstructConfig.from_flat(
-        {
-            "mode": rec.options.get("mode", settings.default_mode),
-            "resolution": rec.options.get("resolution", settings.default_resolution),
-            "device": settings.device,
-            "weights": settings.weights,
-        }
+        flat | {"device": settings.device, "weights": settings.weights}
     )
 
 

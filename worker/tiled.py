@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from core.jobs import TERMINAL, JobState, parse_time
+from core.jobs import TERMINAL, JobState, content_type, parse_time
 from core.lifecycle import Event, TransitionRefused, apply
 from core.tasks import TASK_MERGE, TASK_TILE, send_merge, send_tile
 from pipeline.jsonutil import jsonable
@@ -37,7 +37,7 @@ from pipeline.tiling.run import PipelineTile, TileError, TileResult, reconstruct
 from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 
-from .outputs import content_type, job_config, store_outputs
+from .outputs import job_config, store_outputs
 from .runner import finish_job
 
 log = logging.getLogger("geola.worker.tiled")

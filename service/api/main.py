@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from contextlib import asynccontextmanager
+from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 
 from core.config import Settings, get_settings
 from core.jobs import JobStore
@@ -44,11 +49,31 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Upload LiDAR scans, poll reconstruction jobs, download meshes.",
         lifespan=lifespan,
     )
+    app.add_exception_handler(RequestValidationError, _invalid_request)
     app.include_router(jobs.router)
     app.include_router(uploads.router)
     app.include_router(downloads.router)
     app.include_router(health.router)
     return app
+
+
+def _finite(value: Any) -> Any:
+    """JSON cannot hold NaN or infinities: name them (they reach here as refused inputs)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+async def _invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """FastAPI's 422, but with a refused NaN or Infinity (Python's JSON reads those
+    literals) in the body spelt out instead of failing the response with a 500."""
+    return JSONResponse(
+        status_code=422, content={"detail": _finite(jsonable_encoder(exc.errors()))}
+    )
 
 
 app = create_app()

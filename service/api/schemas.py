@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, Field
 
 from core.jobs import JobRecord, JobState
 
-MeshFormat = Literal["ply", "obj", "glb"]
+from .options import JobOptions, MeshFormat
 
 
 class ArtifactPublic(BaseModel):
@@ -83,18 +83,11 @@ class JobList(BaseModel):
     )
 
 
-class UploadCreate(BaseModel):
+class UploadCreate(JobOptions):
+    """A presigned upload: the scan's name and size, and the job's options."""
+
     filename: str = Field(description="the scan's file name (its suffix helps the format sniffing)")
     size: int = Field(gt=0, description="total bytes the client will upload")
-    mode: Literal["adaptive", "baseline"] | None = None
-    resolution: int | None = None
-    formats: list[MeshFormat] = Field(default_factory=lambda: ["ply"])
-    name: str | None = None
-    tags: list[str] = Field(default_factory=list)
-    voxel: float | Literal["auto"] | None = Field(
-        default=None, description="tiled job: voxel size (m) or 'auto'"
-    )
-    tile_meshes: bool = False
 
 
 class UploadPart(BaseModel):

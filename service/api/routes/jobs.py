@@ -3,21 +3,22 @@
 from __future__ import annotations
 
 import time
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, RedirectResponse, Response, StreamingResponse
 
 from core import lifecycle
-from core.jobs import InputFile, JobRecord, JobState, new_job_id
+from core.jobs import InputFile, JobRecord, JobState, content_type, new_job_id
 from core.lifecycle import Event, TransitionRefused
 
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
 from ...validation import InvalidUpload, validate_mesh, validate_scan
 from ..deps import Services, ServicesDep, TenantDep
+from ..options import MeshFormat, form_schema, from_form, job_options
 from ..schemas import JobList, JobPublic
-from .common import get_record, job_options, new_record, require_succeeded, safe_filename
+from .common import get_record, new_record, require_succeeded, safe_filename
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -40,22 +41,7 @@ _FORM_SCHEMA = {
                             "format": "binary",
                             "description": "optional ground-truth mesh (CD/F1/NC in the metrics)",
                         },
-                        "mode": {"type": "string", "enum": ["adaptive", "baseline"]},
-                        "resolution": {
-                            "type": "integer",
-                            "description": "grid resolution (default 256)",
-                        },
-                        "formats": {"type": "string", "description": "comma list of ply, obj, glb"},
-                        "name": {"type": "string"},
-                        "tags": {"type": "string", "description": "comma list"},
-                        "voxel": {
-                            "type": "string",
-                            "description": "tiled job: voxel size in metres or 'auto'",
-                        },
-                        "tile_meshes": {
-                            "type": "boolean",
-                            "description": "tiled job: also store each tile's mesh",
-                        },
+                        **form_schema(),
                     },
                 }
             }
@@ -109,17 +95,7 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
     try:
         if "file" not in form.files:
             raise HTTPException(422, "the form has no 'file' part (the scan)")
-        f = form.fields
-        opts = job_options(
-            services,
-            mode=f.get("mode"),
-            resolution=f.get("resolution"),
-            formats=f.get("formats"),
-            name=f.get("name"),
-            tags=f.get("tags"),
-            voxel=f.get("voxel"),
-            tile_meshes=f.get("tile_meshes"),
-        )
+        opts = job_options(s, from_form(form.fields))
         scan = form.files["file"]
         received = time.perf_counter() - t0
         t1 = time.perf_counter()
@@ -210,7 +186,7 @@ def get_mesh(
     job_id: str,
     services: ServicesDep,
     tenant: TenantDep,
-    format: Literal["ply", "obj", "glb"] = "ply",
+    format: MeshFormat = "ply",
     redirect: bool | None = Query(
         None, description="redirect to a presigned S3 URL (default: setting)"
     ),
@@ -224,9 +200,6 @@ def get_mesh(
     return _serve(services, art, filename, redirect)
 
 
-_MEDIA = {".obj": "text/plain", ".glb": "model/gltf-binary", ".json": "application/json"}
-
-
 def _serve(services: Services, art, filename: str, redirect: bool | None) -> Response:
     """Stream a stored artifact, or redirect to a presigned URL (S3, when asked/set)."""
     want_redirect = services.settings.download_redirect if redirect is None else redirect
@@ -235,10 +208,9 @@ def _serve(services: Services, art, filename: str, redirect: bool | None) -> Res
             art.key, expires_s=services.settings.presign_expiry_s, filename=filename
         )
         return RedirectResponse(url, status_code=307)
-    suffix = "." + filename.rsplit(".", 1)[-1] if "." in filename else ""
     return StreamingResponse(
         services.storage.iter_bytes(art.key),
-        media_type=_MEDIA.get(suffix, "application/octet-stream"),
+        media_type=content_type(filename),
         headers={
             "Content-Length": str(art.bytes),
             "Content-Disposition": f'attachment; filename="{filename}"',

@@ -17,8 +17,9 @@ from core.storage import NotFound
 
 from ...validation import InvalidUpload, validate_scan
 from ..deps import Services, ServicesDep, TenantDep
+from ..options import job_options
 from ..schemas import UploadCreate, UploadCreated, UploadPart
-from .common import job_options, new_record, safe_filename
+from .common import new_record, safe_filename
 from .jobs import public
 
 router = APIRouter(prefix="/v1/uploads", tags=["uploads"])
@@ -46,16 +47,7 @@ def create_upload(body: UploadCreate, services: ServicesDep, tenant: TenantDep) 
         raise HTTPException(
             413, f"upload of {body.size} bytes exceeds the limit of {s.max_upload_bytes}"
         )
-    opts = job_options(
-        services,
-        mode=body.mode,
-        resolution=body.resolution,
-        formats=body.formats,
-        name=body.name,
-        tags=body.tags,
-        voxel=body.voxel,
-        tile_meshes=body.tile_meshes,
-    )
+    opts = job_options(s, body)
     part = max(s.upload_part_bytes, S3_MIN_PART, math.ceil(body.size / S3_MAX_PARTS))
     n_parts = max(1, math.ceil(body.size / part))
     upload_id = new_job_id()
