@@ -4,8 +4,9 @@ Implements ``/work/shared/EVAL.md``: GT normalisation (scenes concatenated,
 coincident vertices merged, duplicate faces dropped, unit bounding box),
 the input clouds (``clean``, ``noisy``, ``outliers``, ``sparse``), the mesh
 metrics (L1 Chamfer x100, L2 Chamfer x1e4, F1 at 0.005 and 0.01, unsigned
-normal consistency), the sampling floor, and a one-sided point-to-mesh
-distance for inputs without GT.
+normal consistency), the sampling floor, and for inputs without GT the exact
+point-to-mesh distance and the scan metrics of issue 13 (spacing, coverage@k,
+precision@k, p95 input-to-mesh distance over the spacing).
 
 Sampling conventions
 --------------------
@@ -293,17 +294,99 @@ def sampling_floor(gt: trimesh.Trimesh, *, n_samples: int = 100_000, seeds=(1, 2
     return metrics_from_samples(p2, n2, p1, n1)
 
 
-def points_to_mesh_distance(
-    points: np.ndarray, mesh: trimesh.Trimesh, *, k: int = 8, seed: int = 0
-) -> dict:
+#: Point-triangle pairs per vectorised batch (about 300 MB of temporaries at most).
+_PAIR_CHUNK = 500_000
+#: Centroid neighbours whose exact distances give each point's first upper bound.
+_BOUND_K = 4
+
+
+def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Exact distance from each point to the triangle in the same row.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    triangles : (n, 3, 3) float
+
+    Returns
+    -------
+    (n,) float64
+        Euclidean distance to the closest point of the triangle (its face,
+        an edge or a vertex, whichever region the point projects to).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    out = np.empty(len(p))
+    for s in range(0, len(p), _PAIR_CHUNK):
+        q = p[s : s + _PAIR_CHUNK]
+        out[s : s + _PAIR_CHUNK] = np.linalg.norm(
+            trimesh.triangles.closest_point(t[s : s + _PAIR_CHUNK], q) - q, axis=1
+        )
+    return out
+
+
+def points_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Exact unsigned distance from every point to a triangle mesh.
+
+    Method: an upper bound ``u`` per point from the exact distance to the
+    faces of its 4 nearest face centroids (cKDTree); then every face whose
+    bounding box meets the box ``p +- u`` (an R-tree bulk query) is a
+    candidate, and the minimum exact point-triangle distance over them is the
+    answer. The closest face is always among the candidates (its closest point
+    lies in the ball of radius ``u``, inside the box), so the result is exact,
+    not sampled; all steps are vectorised and chunked. Zero-area faces are
+    left out (they add no surface).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    vertices : (v, 3) float
+    faces : (f, 3) int
+
+    Returns
+    -------
+    (n,) float64
+        All ``inf`` when the mesh has no face with area.
+    """
+    from rtree import index
+
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError("points must be (n, 3)")
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64).reshape(-1, 3)]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    tri = tri[np.isfinite(area2) & (area2 > 0)]
+    if len(tri) == 0 or len(p) == 0:
+        return np.full(len(p), np.inf)
+    k = min(_BOUND_K, len(tri))
+    _, near = cKDTree(tri.mean(axis=1)).query(p, k=k, workers=-1)
+    near = near.reshape(len(p), k)
+    bound = point_triangle_distance(np.repeat(p, k, axis=0), tri[near.ravel()])
+    bound = bound.reshape(-1, k).min(axis=1)
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    prop = index.Property()
+    prop.dimension = 3
+    tree = index.Index(((i, (*lo[i], *hi[i]), None) for i in range(len(tri))), properties=prop)
+    # widen by a hair so rounding cannot drop the bound's own face
+    pad = bound * (1 + 1e-9) + 1e-12 * (1.0 + np.abs(p).max())
+    best = bound.copy()
+    step = max(1, _PAIR_CHUNK // 16)
+    for s in range(0, len(p), step):
+        q, r = p[s : s + step], pad[s : s + step, None]
+        ids, counts = tree.intersection_v(q - r, q + r)
+        if len(ids) == 0:
+            continue
+        ids = ids.astype(np.int64)
+        owner = np.repeat(np.arange(len(q)), counts.astype(np.int64))
+        d = point_triangle_distance(q[owner], tri[ids])
+        np.minimum.at(best[s : s + step], owner, d)
+    return best
+
+
+def points_to_mesh_distance(points: np.ndarray, mesh: trimesh.Trimesh, **_: object) -> dict:
     """One-sided distance from each point to a mesh surface (for inputs without GT).
 
-    Method: the mesh is sampled densely (at least 200,000 samples and 4 per
-    point); for each point the faces of its ``k`` nearest samples are the
-    candidates and the exact point-triangle distance to them is taken
-    (vectorised ``trimesh.triangles.closest_point``). The result is an upper
-    bound on the true distance, exact whenever the closest face is among the
-    candidates, and far faster than ``trimesh.proximity`` on 10^5 points.
+    Exact point-triangle distances (:func:`points_to_mesh`), summarised.
 
     Parameters
     ----------
@@ -323,42 +406,111 @@ def points_to_mesh_distance(
         raise ValueError("no points")
     if _is_empty(mesh):
         return {"mean": float("inf"), "p95": float("inf"), "max": float("inf"), "n": len(p)}
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    # sample face ids directly so the candidates are faces
-    tri = v[f]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    m = max(200_000, 4 * len(p))
-    rng = np.random.default_rng(seed)
-    cdf = np.cumsum(area)
-    face = np.minimum(np.searchsorted(cdf, rng.random(m) * cdf[-1], side="right"), len(f) - 1)
-    u, w = rng.random(m), rng.random(m)
-    flip = u + w > 1
-    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-    t = tri[face]
-    samples = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])
-    # every face with area also contributes its centroid, so small faces are candidates
-    cent_faces = np.flatnonzero(area > 0)
-    samples = np.concatenate([samples, tri[cent_faces].mean(axis=1)])
-    face = np.concatenate([face, cent_faces])
-    kk = min(k, len(samples))
-    _, idx = cKDTree(samples).query(p, k=kk, workers=-1)
-    idx = idx.reshape(len(p), kk)
-    cand = face[idx]  # (n, k)
-    best = np.full(len(p), np.inf)
-    chunk = 200_000 // kk + 1
-    for s in range(0, len(p), chunk):  # bounded memory, vectorised inside
-        c = cand[s : s + chunk].reshape(-1)
-        q = np.repeat(p[s : s + chunk], kk, axis=0)
-        cp = trimesh.triangles.closest_point(tri[c], q)
-        d = np.linalg.norm(cp - q, axis=1).reshape(-1, kk)
-        best[s : s + chunk] = d.min(axis=1)
+    best = points_to_mesh(p, mesh.vertices, mesh.faces)
     return {
         "mean": float(best.mean()),
         "p95": float(np.percentile(best, 95)),
         "max": float(best.max()),
         "n": len(p),
     }
+
+
+# --------------------------------------------------------------------------- scans (no GT)
+
+#: Multiples of the scan's spacing at which coverage and precision are quoted.
+SCAN_KS: tuple[float, ...] = (2, 4)
+#: Surface samples for precision: at least this many, and ``SAMPLES_PER_S2`` per
+#: spacing-square of area, capped at ``MAX_SCAN_SAMPLES``.
+MIN_SCAN_SAMPLES = 100_000
+SAMPLES_PER_S2 = 20
+MAX_SCAN_SAMPLES = 2_000_000
+
+
+def scan_spacing(points: np.ndarray) -> float:
+    """A scan's spacing s: the median distance from a point to its 4th nearest
+    neighbour. The 4th, not the 1st, so the near-duplicate pairs that
+    overlapping strips and multiple returns leave do not shrink it."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 5:
+        raise ValueError(f"need an (n >= 5, 3) cloud for the spacing, got {p.shape}")
+    d, _ = cKDTree(p).query(p, k=5, workers=-1)
+    return float(np.median(d[:, 4]))
+
+
+def _k_label(k: float) -> str:
+    return f"{k:g}"
+
+
+def scan_metrics(
+    points: np.ndarray,
+    vertices: np.ndarray | None,
+    faces: np.ndarray | None,
+    *,
+    ks: tuple[float, ...] = SCAN_KS,
+    seed: int = 0,
+    spacing: float | None = None,
+    max_samples: int = MAX_SCAN_SAMPLES,
+) -> dict:
+    """Coverage and precision of a mesh against the scan it was made from (no GT).
+
+    With s the scan's spacing (:func:`scan_spacing`):
+
+    - ``coverage@k``: fraction of the input points within k·s of the mesh
+      (exact point-triangle distances, :func:`points_to_mesh`);
+    - ``precision@k``: fraction of the mesh's *area* within k·s of an input
+      point: the mesh is sampled uniformly by area (max(100k, 20 per s^2 of
+      area), capped at ``max_samples``; seed ``seed``) and each sample's
+      nearest input point found with a cKDTree;
+    - ``p95_over_s``: the 95th percentile of the input-to-mesh distance over s.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The input cloud (what the method saw).
+    vertices : (v, 3) float or None
+    faces : (f, 3) int or None
+        The mesh; None, no faces or zero area score as a failure (coverage and
+        precision 0, p95 inf).
+    ks : tuple of float
+    seed : int
+    spacing : float, optional
+        s, when already known (computed from ``points`` otherwise).
+
+    Returns
+    -------
+    dict
+        ``spacing``, ``points``, ``faces``, ``area``, ``samples``,
+        ``coverage@k`` and ``precision@k`` per k, ``p95_over_s``,
+        ``mean_over_s``, ``failed``.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    s = scan_spacing(p) if spacing is None else float(spacing)
+    if not s > 0:
+        raise ValueError(f"the scan's spacing must be > 0, got {s}")
+    out: dict = {"spacing": s, "points": len(p), "faces": 0, "area": 0.0, "samples": 0}
+    mesh = None
+    if vertices is not None and faces is not None and len(faces):
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if _is_empty(mesh):
+        for k in ks:
+            out[f"coverage@{_k_label(k)}"] = 0.0
+            out[f"precision@{_k_label(k)}"] = 0.0
+        return {**out, "p95_over_s": float("inf"), "mean_over_s": float("inf"), "failed": True}
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    out["faces"] = len(f)
+    out["area"] = float(mesh.area)
+    d_in = points_to_mesh(p, v, f)
+    m = int(round(min(max(MIN_SCAN_SAMPLES, SAMPLES_PER_S2 * out["area"] / s**2), max_samples)))
+    samples, _ = sample_surface(v, f, m, seed=seed)
+    d_out, _ = cKDTree(p).query(samples, k=1, workers=-1)
+    out["samples"] = m
+    for k in ks:
+        out[f"coverage@{_k_label(k)}"] = float((d_in <= k * s).mean())
+        out[f"precision@{_k_label(k)}"] = float((d_out <= k * s).mean())
+    out["p95_over_s"] = float(np.percentile(d_in, 95) / s)
+    out["mean_over_s"] = float(d_in.mean() / s)
+    out["failed"] = False
+    return out
 
 
 def load_gt_frame(path: str | Path) -> tuple[trimesh.Trimesh, np.ndarray]:
