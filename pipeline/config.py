@@ -214,14 +214,18 @@ class ExtractConfig:
         None, "iso-value in grid spacings (None: 1.2 h, retried at 1.6/2.0 h when the cut fails)"
     )
     cut: bool = _opt(True, "min-cut the double cover to one layer (open surfaces)")
+    retry_coarser: bool = _opt(
+        True, "when the self-check fails, retry once on a grid half as fine and keep the better"
+    )
 
     def __post_init__(self) -> None:
         if self.iso is not None and not (
             isinstance(self.iso, int | float) and math.isfinite(self.iso) and self.iso > 0
         ):
             _fail("iso", self.iso, "a finite number > 0 or None")
-        if not isinstance(self.cut, bool):
-            _fail("cut", self.cut, "true or false")
+        for name in ("cut", "retry_coarser"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(name, getattr(self, name), "true or false")
 
 
 @dataclass(frozen=True)

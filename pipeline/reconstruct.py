@@ -20,6 +20,7 @@ Every knob is a field of :class:`pipeline.config.ReconstructConfig`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,6 +42,7 @@ from .patches import build_patches
 from .planning import QueryPlan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
+from .selfcheck import SelfCheck, point_spacing, self_check
 
 __all__ = [
     "ProgressCallback",
@@ -103,12 +105,15 @@ class _Progress:
 
     def __init__(self, callback: ProgressCallback | None) -> None:
         self.callback = callback
+        self.last = 0.0
 
     def __call__(self, stage: str, fraction: float) -> None:
         if self.callback is None:
             return
         lo, hi = _SPAN[stage]
-        self.callback(stage, float(lo + (hi - lo) * min(max(fraction, 0.0), 1.0)))
+        overall = float(lo + (hi - lo) * min(max(fraction, 0.0), 1.0))
+        self.last = max(self.last, overall)  # monotone: a coarser retry holds the bar
+        self.callback(stage, self.last)
 
     def stage(self, stage: str) -> Callable[[float], None]:
         return lambda f: self(stage, f)
@@ -221,6 +226,108 @@ def _evaluate(
     return _Evaluated(sites, values, patch_time, udf_time)
 
 
+@dataclass
+class _GridRun:
+    """One attempt: plan, evaluate, fill and extract on one grid, and its check."""
+
+    config: ReconstructConfig
+    grid: Grid
+    plan: QueryPlan
+    ext: Any
+    n_evaluated: int
+    n_filled: int
+    timings: dict[str, float]
+    check: SelfCheck
+
+    def summary(self, unit: UnitCube) -> dict[str, Any]:
+        return {
+            "resolution": self.config.resolution,
+            "faces": int(len(self.ext.faces)),
+            "queries_evaluated": self.n_evaluated,
+            "self_check": _check_in_input_units(self.check, unit).as_dict(),
+            "seconds": {k: round(v, 4) for k, v in self.timings.items()},
+        }
+
+
+def _mesh_on_grid(
+    cfg: ReconstructConfig,
+    norm: _Normalised,
+    pc: PointCloud,
+    predictor: Any,
+    prog: _Progress,
+    spacing: float,
+) -> _GridRun:
+    """Plan, evaluate, fill and extract on ``cfg``'s grid; self-check the mesh."""
+    t = time.perf_counter()
+    grid = Grid.for_resolution(cfg.resolution)
+    plan = plan_queries(norm.points, cKDTree(norm.points), grid, cfg)
+    plan_time = time.perf_counter() - t
+    prog("patch", 1.0)
+    ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)
+
+    t = time.perf_counter()
+    udf, known = scatter_values(grid.shape, ev.sites, ev.values, far=FAR)
+    n_filled = 0
+    if cfg.mode is Mode.ADAPTIVE:
+        n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
+    udf_time = ev.udf_seconds + time.perf_counter() - t
+    prog("udf", 1.0)
+
+    t = time.perf_counter()
+    try:
+        ext = _extract(
+            udf,
+            grid.bounds,
+            iso=cfg.extract.iso,
+            cut=cfg.extract.cut,
+            device=cfg.runtime.device,
+            progress=prog.stage("extract"),
+        )
+    except RuntimeError as exc:  # the extractor's "no surface below the iso-value"
+        raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
+    if len(ext.faces) == 0:
+        raise ReconstructionError(f"{pc.source}: the extractor found no surface")
+    check = self_check(norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=spacing)
+    if not ext.info.get("cut_ok", True):
+        kept = ", ".join(f"{a['kept_fraction']:.1%} at {a['iso']} h" for a in ext.info["iso_tried"])
+        reason = f"the min-cut could not separate the double cover's layers (kept {kept})"
+        check = dataclasses.replace(check, status="degraded", reasons=(*check.reasons, reason))
+    extract_time = time.perf_counter() - t
+    timings = {"patch": plan_time + ev.patch_seconds, "udf": udf_time, "extract": extract_time}
+    return _GridRun(cfg, grid, plan, ext, len(ev.sites), n_filled, timings, check)
+
+
+#: The coarsest grid a failed check falls back to.
+MIN_RETRY_RESOLUTION = 64
+
+
+def _coarser(cfg: ReconstructConfig) -> ReconstructConfig | None:
+    """The config one grid level coarser (half the resolution, even), or None
+    when already at :data:`MIN_RETRY_RESOLUTION`. A grid finer than the data's
+    noise or spacing is the usual cause of a failed cut (docs/pipeline.md)."""
+    res = (cfg.resolution // 2) // 2 * 2
+    if res < MIN_RETRY_RESOLUTION:
+        return None
+    return cfg.replace(resolution=res)
+
+
+def _better(b: _GridRun, a: _GridRun) -> bool:
+    """Is attempt ``b`` better than ``a``? A passing check beats a failing one;
+    between equals, the larger coverage x precision."""
+    if b.check.ok != a.check.ok:
+        return b.check.ok
+    if a.check.ok:  # both fine: keep the finer grid
+        return False
+    return b.check.coverage * b.check.precision > a.check.coverage * a.check.precision
+
+
+def _check_in_input_units(check: SelfCheck, unit: UnitCube) -> SelfCheck:
+    """The check with its distances in the scan's own units."""
+    return dataclasses.replace(
+        check, tolerance=check.tolerance / unit.scale, spacing=check.spacing / unit.scale
+    )
+
+
 def reconstruct(
     source: str | Path | PointCloud,
     config: ReconstructConfig | None = None,
@@ -282,42 +389,30 @@ def reconstruct(
 
     t = time.perf_counter()
     norm = _normalise(pc, cfg, unit)
-    grid = Grid.for_resolution(cfg.resolution)
-    plan = plan_queries(norm.points, cKDTree(norm.points), grid, cfg)
-    plan_time = time.perf_counter() - t
-    prog("patch", 1.0)
-
+    spacing = point_spacing(norm.points)  # the scan's own scale, unit-cube units
+    timings["normalise"] = time.perf_counter() - t
     t = time.perf_counter()
     predictor = _load_predictor(cfg.runtime.weights, cfg.runtime.device)
-    plan.seconds["load_model"] = time.perf_counter() - t  # cached after the first call
-    ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)
-
-    t = time.perf_counter()
-    udf, known = scatter_values(grid.shape, ev.sites, ev.values, far=FAR)
-    n_filled = 0
-    if cfg.mode is Mode.ADAPTIVE:
-        n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
-    timings["patch"] = plan_time + ev.patch_seconds
-    timings["udf"] = ev.udf_seconds + time.perf_counter() - t
-    prog("udf", 1.0)
-
-    t = time.perf_counter()
-    try:
-        ext = _extract(
-            udf,
-            grid.bounds,
-            iso=cfg.extract.iso,
-            cut=cfg.extract.cut,
-            device=cfg.runtime.device,
-            progress=prog.stage("extract"),
-        )
-    except RuntimeError as exc:  # the extractor's "no surface below the iso-value"
-        raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
-    timings["extract"] = time.perf_counter() - t
-    if len(ext.faces) == 0:
-        raise ReconstructionError(f"{pc.source}: the extractor found no surface")
-    vertices = norm.unit.inverse(ext.vertices, offset=pc.offset)
-    faces = np.asarray(ext.faces, dtype=np.int64)
+    load_seconds = time.perf_counter() - t  # cached after the first call
+    run = _mesh_on_grid(cfg, norm, pc, predictor, prog, spacing)
+    run.plan.seconds["load_model"] = load_seconds
+    attempts = [run]
+    retry = _coarser(cfg) if not run.check.ok and cfg.extract.retry_coarser else None
+    if retry is not None:  # a failed check: the same points on a grid half as fine
+        try:
+            again = _mesh_on_grid(retry, norm, pc, predictor, prog, spacing)
+        except ReconstructionError:
+            again = None
+        if again is not None:
+            attempts.append(again)
+            if _better(again, run):
+                run = again
+    for k in ("patch", "udf", "extract"):  # a retry's time is part of the stage's time
+        timings[k] = sum(a.timings[k] for a in attempts)
+    timings["patch"] += timings.pop("normalise")
+    timings = {k: timings[k] for k in ("read", "patch", "udf", "extract")}
+    vertices = norm.unit.inverse(run.ext.vertices, offset=pc.offset)
+    faces = np.asarray(run.ext.faces, dtype=np.int64)
     timings["total"] = time.perf_counter() - t_start
 
     report = build_report(
@@ -325,16 +420,18 @@ def reconstruct(
         cfg,
         timings=timings,
         unit=norm.unit,
-        grid=grid,
-        plan=plan,
+        grid=run.grid,
+        plan=run.plan,
         outliers=norm.outliers,
         n_outliers=norm.n_outliers,
-        n_evaluated=len(ev.sites),
-        n_filled=n_filled,
+        n_evaluated=run.n_evaluated,
+        n_filled=run.n_filled,
         n_vertices=len(vertices),
         n_faces=len(faces),
         model=getattr(predictor, "info", {}),
-        extract=ext,
+        extract=run.ext,
+        check=_check_in_input_units(run.check, norm.unit),
+        attempts=[a.summary(norm.unit) for a in attempts] if len(attempts) > 1 else None,
     )
     if gt_frame is not None:
         from .metrics import gt_metrics

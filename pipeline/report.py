@@ -14,6 +14,7 @@ from .jsonutil import jsonable
 from .normalise import UnitCube
 from .planning import QueryPlan
 from .queries import Grid
+from .selfcheck import SelfCheck
 
 __all__ = ["build_report"]
 
@@ -34,11 +35,16 @@ def build_report(
     n_faces: int,
     model: dict[str, Any],
     extract: Any,
+    check: SelfCheck,
+    attempts: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """JSON-ready ``source``, ``format``, ``timings`` (s, 4 decimals), ``counts``,
     ``options`` (the flat config), ``model`` and ``stages`` (planning details,
-    outlier step, grid, frame, extractor timings and info)."""
-    return {
+    outlier step, grid, frame, extractor timings and info), ``self_check``
+    (:mod:`pipeline.selfcheck`: coverage, precision, status ok/degraded with the
+    reasons) and, when the check failed and a coarser grid was tried,
+    ``attempts`` (one summary per grid, the kept one named by ``resolution``)."""
+    out = {
         "source": pc.source,
         "format": pc.format,
         "timings": {k: round(float(v), 4) for k, v in timings.items()},
@@ -65,4 +71,9 @@ def build_report(
                 "extract": {"timings": extract.timings, "info": extract.info},
             }
         ),
+        "self_check": jsonable(check.as_dict()),
     }
+    if attempts is not None:
+        out["attempts"] = jsonable(attempts)
+        out["stages"]["resolution_used"] = int(grid.n + 1)
+    return out

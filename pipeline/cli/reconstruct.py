@@ -19,8 +19,9 @@ def add_parser(subparsers: Any, summary: str) -> argparse.ArgumentParser:
         help=summary,
         description=summary
         + " Writes the mesh in the input's coordinates and OUTPUT.json (timings, counts,"
-        " options, model; metrics with --gt). Exit codes: 0 done, 1 no surface found,"
-        " 2 bad input or option.",
+        " options, model, self-check; metrics with --gt). Exit codes: 0 done, 1 no surface"
+        " found, 2 bad input or option, 3 mesh written but degraded (its self-check failed:"
+        " too little of the input near the mesh, or layers not separated).",
     )
     p.add_argument(
         "input", help="point cloud: PLY, XYZ/TXT/CSV, NPY, PCD, LAS/LAZ, E57, KITTI .bin"
@@ -151,7 +152,29 @@ def run(args: argparse.Namespace) -> int:
         f"report {report}",
         file=sys.stderr,
     )
-    return 0
+    return report_check(result.report)
+
+
+#: Exit code of a run that wrote a mesh whose self-check failed (degraded).
+EXIT_DEGRADED = 3
+
+
+def report_check(report: dict) -> int:
+    """Print the self-check line (and a warning when degraded); the exit code."""
+    sc = report.get("self_check") or {}
+    if not sc:
+        return 0
+    print(
+        f"self-check: {100 * sc['coverage']:.1f} % of the input points within "
+        f"{sc['tolerance']:.4g} of the mesh, {100 * sc['precision']:.1f} % of the mesh near "
+        f"the points: {sc['status']}",
+        file=sys.stderr,
+    )
+    if sc["status"] == "ok":
+        return 0
+    for reason in sc["reasons"]:
+        print(f"geola reconstruct: warning: degraded result: {reason}", file=sys.stderr)
+    return EXIT_DEGRADED
 
 
 class _Bar:

@@ -162,12 +162,15 @@ def extract_mesh(
         kept = len(faces) / max(info["cover_faces"], 1)
         tried.append({"iso": level, "kept_fraction": round(kept, 4)})
         if not cut or MIN_KEPT_FRACTION <= kept <= MAX_KEPT_FRACTION:
+            info["cut_ok"] = True
             break
         if best is None or kept > best[0]:
             best = (kept, x, faces, info)
     else:
         if best is not None:  # every level failed: both layers beat almost nothing
             _, x, faces, info = best
+        # the caller must not take this for a clean result (reconstruct's self-check)
+        info["cut_ok"] = False
     info["iso_tried"] = tried
     c0 = time.process_time()
     t0 = time.perf_counter()

@@ -76,7 +76,8 @@ class PipelineTile:
         from pipeline.io import PointCloud, PointCloudError
 
         base = self.config if self.config is not None else ReconstructConfig()
-        opts = base.replace(resolution=plan.resolution)
+        # a tile's grid is its lattice box: a coarser retry would break the seams
+        opts = base.replace(resolution=plan.resolution, retry_coarser=False)
         if self.sigma_percentiles is not None:
             opts = opts.replace(sigma_percentiles=tuple(self.sigma_percentiles))
         unit = tile_unit_cube(tile, plan)
