@@ -18,15 +18,31 @@ def _shared_data() -> Path:
 
 def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
     """Add the ``eval`` sub-command."""
+    from pipeline.evaluation.scans import SCAN_METHODS
     from pipeline.evaluation.shapes import METHODS, SUITES
     from pipeline.metrics import VARIANTS
 
     p = subparsers.add_parser("eval", help=summary, description=summary)
-    p.add_argument("--suite", choices=sorted(SUITES), default="dev", help="named suite")
+    p.add_argument(
+        "--suite",
+        choices=sorted([*SUITES, "scans"]),
+        default="dev",
+        help="named suite; 'scans' = every real scan with ours, Poisson and BPA, scored "
+        "without GT (coverage, precision, p95 / spacing)",
+    )
     p.add_argument("--quick", action="store_true", help="same as --suite quick (CI-sized)")
-    p.add_argument("--methods", nargs="+", choices=METHODS, help="subset of methods")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        choices=[*METHODS, *(m for m in SCAN_METHODS if m not in METHODS)],
+        help=f"subset of methods (scans suite: {', '.join(SCAN_METHODS)})",
+    )
     p.add_argument("--variants", nargs="+", choices=VARIANTS, help="subset of input variants")
-    p.add_argument("--shapes", nargs="+", help="GT mesh stems (default: the suite's)")
+    p.add_argument(
+        "--shapes",
+        nargs="+",
+        help="GT mesh stems (default: the suite's); scans suite: scan file names, stems or globs",
+    )
     p.add_argument("--resolution", type=int, help="ours' grid resolution (default: the suite's)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--out", type=Path, help="output folder (default results/<suite>)")
@@ -43,7 +59,12 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
         "--peer-timeout",
         type=float,
         help="seconds each peer step (normals, surface) may run before its process is killed "
-        "and the run counted as failed (default 300)",
+        "and the run counted as failed (default 300); scans suite: every method's limit",
+    )
+    p.add_argument(
+        "--max-points",
+        type=int,
+        help="scans suite: subsample scans with more points to this many (seed 0; default 500000)",
     )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     p.add_argument(
@@ -73,11 +94,67 @@ def _command_line(args: argparse.Namespace, suite: str) -> str:
     return "geola eval " + " ".join(parts)
 
 
+def _run_scans(args: argparse.Namespace) -> int:
+    """``--suite scans``: every real scan x (ours, poisson, bpa), written to scans.md/.json."""
+    from pipeline.evaluation.report import update_readme
+    from pipeline.evaluation.scans import (
+        SCAN_METHODS,
+        SCAN_TIMEOUT_S,
+        SCANS_BEGIN,
+        SCANS_END,
+        ScanSuiteConfig,
+        run_scan_suite,
+        scans_readme_section,
+        write_scan_report,
+    )
+    from pipeline.evaluation.suite import load_records
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    scans = args.scans or _shared_data() / "scans"
+    out = args.out or Path("results") / "scans"
+    cfg = ScanSuiteConfig(
+        scans_dir=scans,
+        out=out,
+        names=args.shapes,
+        methods=args.methods or SCAN_METHODS,
+        resolution=args.resolution,
+        device=args.device,
+        threads=args.threads,
+        timeout_s=args.peer_timeout or SCAN_TIMEOUT_S,
+        budget_s=None if args.budget_min is None else args.budget_min * 60,
+        command=_command_line(args, "scans"),
+        **({"max_points": args.max_points} if args.max_points else {}),
+    )
+    try:
+        cfg.validate()
+        if args.report_only:
+            data = load_records(out / "scans.json")
+            write_scan_report(data, out)
+        else:
+            data = run_scan_suite(cfg, log=lambda s: print(s, flush=True))
+        if args.readme:
+            link = os.path.relpath(out / "scans.md", args.readme.parent)
+            update_readme(
+                args.readme, scans_readme_section(data, link), begin=SCANS_BEGIN, end=SCANS_END
+            )
+            print(f"updated {args.readme}")
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"geola eval: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}/scans.md")
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
     from pipeline.evaluation.report import readme_section, update_readme
     from pipeline.evaluation.suite import SuiteConfig, load_records, run_suite, write_report
 
     suite = "quick" if args.quick else args.suite
+    if suite == "scans":
+        return _run_scans(args)
     if args.threads:
         import torch
 

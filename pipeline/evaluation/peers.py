@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import multiprocessing
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +23,14 @@ POISSON_DEPTH = 9
 POISSON_DENSITY_QUANTILE = 0.1
 #: Ball radii, as multiples of the mean nearest-neighbour spacing of the input.
 BPA_RADIUS_FACTORS = (1.0, 2.0, 4.0)
+#: The scan suite's peer settings (issue 13), as a LiDAR user would run them:
+#: Poisson trimmed only by its 2 % lowest-density vertices (real scans have few
+#: holes to bridge), ball radii 1.5, 3 and 6 x the mean spacing (LiDAR density
+#: varies 10-100x inside one scan, so the largest ball must span the thin part).
+SCAN_PEER_OPTIONS: dict[str, dict] = {
+    "poisson": {"depth": POISSON_DEPTH, "density_quantile": 0.02},
+    "bpa": {"radius_factors": (1.5, 3.0, 6.0)},
+}
 #: Seconds a peer step (normal orientation, then the surface) may take before
 #: its process is killed and the run counted as failed. Open3D's orientation
 #: once ran 12 min on a clean CAD plate with no way to interrupt it in-process.
@@ -196,8 +205,17 @@ PEERS = {"poisson": poisson, "bpa": ball_pivoting}
 _NORMALS_CACHE: dict = {}
 
 
-def run_peer(name: str, points: np.ndarray, *, timeout_s: float = PEER_TIMEOUT_S) -> PeerResult:
+def run_peer(
+    name: str,
+    points: np.ndarray,
+    *,
+    timeout_s: float = PEER_TIMEOUT_S,
+    options: dict | None = None,
+) -> PeerResult:
     """Run a peer in child processes that are killed after ``timeout_s`` each.
+
+    ``options`` are keyword arguments of the peer function (e.g. ``depth``,
+    ``density_quantile`` or ``radius_factors``; the defaults otherwise).
 
     Two steps, each in its own process: the normals (cached here for the next
     peer on the same cloud, failures included, so a stalled orientation costs
@@ -218,22 +236,28 @@ def run_peer(name: str, points: np.ndarray, *, timeout_s: float = PEER_TIMEOUT_S
     if key not in _NORMALS_CACHE:
         _NORMALS_CACHE.clear()
         try:
-            _NORMALS_CACHE[key] = _in_child("estimate_normals", (pts,), {}, timeout_s, "normals")
+            _NORMALS_CACHE[key] = in_child(estimate_normals, (pts,), {}, timeout_s, "normals")
         except RuntimeError as exc:
             _NORMALS_CACHE[key] = exc
     cached = _NORMALS_CACHE[key]
     if isinstance(cached, Exception):
         raise type(cached)(f"{name}: {cached}")
     normals, seconds, info = cached
-    result = _in_child(PEERS[name].__name__, (pts,), {"normals": normals}, timeout_s, name)
+    kwargs = {**(options or {}), "normals": normals}
+    result = in_child(PEERS[name], (pts,), kwargs, timeout_s, name)
     result.timings["normals"] = seconds
     result.timings["total"] = result.timings.get("total", 0.0) + seconds
     result.info.update(info)
     return result
 
 
-def _in_child(func: str, args: tuple, kwargs: dict, timeout_s: float, what: str):
-    """``func(*args, **kwargs)`` of this module in a spawned process, with a time limit."""
+def in_child(func: Callable, args: tuple, kwargs: dict, timeout_s: float, what: str):
+    """``func(*args, **kwargs)`` in a spawned process, killed after ``timeout_s``.
+
+    ``func`` must be a module-level function (it is pickled by name). Raises
+    :class:`PeerTimeout` past the limit, RuntimeError when the call raised (its
+    message and traceback) or the process died.
+    """
     ctx = multiprocessing.get_context("spawn")
     receive, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child_main, args=(func, args, kwargs, send), daemon=True)
@@ -258,11 +282,11 @@ def _in_child(func: str, args: tuple, kwargs: dict, timeout_s: float, what: str)
     return payload
 
 
-def _child_main(func: str, args: tuple, kwargs: dict, send) -> None:
+def _child_main(func: Callable, args: tuple, kwargs: dict, send) -> None:
     import traceback
 
     try:
-        send.send(("ok", globals()[func](*args, **kwargs)))
+        send.send(("ok", func(*args, **kwargs)))
     except Exception as exc:  # sent to the parent, which records it as the peer's failure
         send.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}"))
     finally:

@@ -290,10 +290,13 @@ def readme_section(data: dict, results_link: str) -> str:
     return "\n".join(lines)
 
 
-def update_readme(path: Path, section: str) -> None:
-    """Replace the marked block of ``path`` with ``section`` (error if the markers are missing)."""
+def update_readme(
+    path: Path, section: str, *, begin: str = README_BEGIN, end: str = README_END
+) -> None:
+    """Replace the block of ``path`` between ``begin`` and ``end`` (both included) with
+    ``section`` (error if the markers are missing); the rest of the file is kept."""
     text = Path(path).read_text()
-    i, j = text.find(README_BEGIN), text.find(README_END)
+    i, j = text.find(begin), text.find(end)
     if i < 0 or j < i:
-        raise ValueError(f"{path} has no {README_BEGIN!r} ... {README_END!r} block to replace")
-    Path(path).write_text(text[:i] + section + text[j + len(README_END) :])
+        raise ValueError(f"{path} has no {begin!r} ... {end!r} block to replace")
+    Path(path).write_text(text[:i] + section + text[j + len(end) :])
