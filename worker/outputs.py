@@ -43,9 +43,12 @@ def store_outputs(
     workdir: Path,
     *,
     extra: Iterable[tuple[str, Path, str]] = (),
+    vertex_values: np.ndarray | None = None,
 ) -> list[Artifact]:
-    """Store ``mesh.<fmt>`` for each of the job's formats, each ``(name, path,
-    kind)`` of ``extra`` (a tiled job's per-tile meshes) and ``report.json``;
+    """Store ``mesh.<fmt>`` for each of the job's formats (with ``vertex_values``,
+    the per-vertex distances of :mod:`worker.confidence`, in PLY and GLB), each
+    ``(name, path, kind)`` of ``extra`` (a tiled job's per-tile meshes, the
+    dashboard's point preview) and ``report.json``;
     returns their artifacts in that order. Keys depend on the job id alone, so
     a redelivered job overwrites the same objects."""
     from pipeline.meshio import save_mesh
@@ -59,7 +62,7 @@ def store_outputs(
 
     for fmt in rec.formats:
         out = workdir / f"mesh.{fmt}"
-        save_mesh(vertices, faces, out)
+        save_mesh(vertices, faces, out, vertex_values=vertex_values)
         put(out.name, out, "mesh")
     for name, path, kind in extra:
         put(name, path, kind)

@@ -62,7 +62,7 @@ def test_second_delivery_changes_nothing(env):
     assert again.attempts == done.attempts == 1 and again.finished_at == done.finished_at
     assert sorted(o.key for o in store.storage.list(rec.prefix)) == keys
     assert store.storage.get_bytes(rec.prefix + "mesh.ply") == mesh
-    assert [a.name for a in again.artifacts] == ["mesh.ply", "report.json"]
+    assert [a.name for a in again.artifacts] == ["mesh.ply", "preview/points.ply", "report.json"]
     assert rec.id not in live.active_jobs() and live.run_owner(rec.id) is None
 
 

@@ -33,9 +33,16 @@ def test_worker_killed_mid_job_finishes_after_restart(client, worker, service_st
     assert job["state"] == "succeeded", (job["error"], killed_at_stage)
     assert job["attempts"] == 2  # the killed run and the one after the restart, no third
     names = [a["name"] for a in job["artifacts"]]
-    assert sorted(names) == ["mesh.obj", "mesh.ply", "report.json"]
+    assert sorted(names) == ["mesh.obj", "mesh.ply", "preview/points.ply", "report.json"]
     keys = sorted(o.key.rsplit("/", 1)[-1] for o in service_storage.list(f"jobs/alpha/{job_id}/"))
-    assert keys == ["job.json", "laspy_autzen_trim.laz", "mesh.obj", "mesh.ply", "report.json"]
+    assert keys == [
+        "job.json",
+        "laspy_autzen_trim.laz",
+        "mesh.obj",
+        "mesh.ply",
+        "points.ply",
+        "report.json",
+    ]
     mesh = client.get(f"/v1/jobs/{job_id}/mesh")
     assert mesh.status_code == 200 and int(mesh.headers["content-length"]) == len(mesh.content)
     # later passes of the reaper leave the finished job alone
