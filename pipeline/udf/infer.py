@@ -11,7 +11,9 @@ import torch
 
 from ..device import resolve_device
 from .checkpoint import DEFAULT_WEIGHTS, load_weights, sha256
-from .model import LocalUDFNet, count_params, flops_per_query, normalise_patches
+from .model import FusedUDF, LocalUDFNet, count_params, flops_per_query, normalise_patches
+
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 class UDFPredictor:
@@ -34,22 +36,38 @@ class UDFPredictor:
         *,
         device: str | torch.device = "auto",
         chunk: int | None = None,
-        precision: str = "fp32",
+        precision: str = "auto",
+        fused: bool = True,
+        block: int | None = None,
         info: dict[str, Any] | None = None,
     ) -> None:
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if chunk is not None and chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.device = resolve_device(device) if isinstance(device, str) else device
         self.model = model.to(self.device).eval()
-        # None: per call, 16384 on CUDA; on CPU 512 with one torch thread (keeps the
-        # (chunk * K, width) activations in cache) and 8192 with more (small chunks
-        # then spend their time in thread sync: 512 -> 8192 was 512 -> 1968 q/s on
-        # the loaded 2-core machine, benchmarks/bench_udf.py)
-        self.chunk = chunk
+        if precision == "auto":
+            precision = "bf16" if bf16_is_fast(self.device) else "fp32"
         self.precision = precision
+        # None: per call, 16384 on CUDA, 2048 on CPU. With ``fused`` (the default) the
+        # chunk only bounds the (chunk, K, 7) inputs and the per-patch fits; the
+        # per-point MLP runs over blocks of ``block`` patches (32 on CPU, so its
+        # activations stay in cache; the whole chunk on CUDA). The unfused
+        # reference (``fused=False``) runs whole chunks through the module.
+        self.chunk = chunk
+        self.fused = fused
+        self.block = block
         self.k = model.config.k
+        self._fast = (
+            FusedUDF(
+                self.model,
+                dtype=torch.bfloat16 if precision == "bf16" else torch.float32,
+                block=block or (32 if self.device.type == "cpu" else 1 << 30),
+            )
+            if fused
+            else None
+        )
         self.info: dict[str, Any] = {
             "name": "untitled",
             "params": count_params(model),
@@ -60,12 +78,15 @@ class UDFPredictor:
             "device": str(self.device),
             "chunk": chunk or "auto",
             "precision": precision,
+            "fused": fused,
             "k": self.k,
         }
 
     def _auto_chunk(self) -> int:
         if self.device.type == "cuda":
             return 16384
+        if self.fused:
+            return 2048
         return 512 if torch.get_num_threads() == 1 else 8192
 
     def predict(
@@ -101,15 +122,20 @@ class UDFPredictor:
         out = np.empty(m, dtype=np.float32)
         chunk = self.chunk or self._auto_chunk()
         autocast = torch.autocast(
-            self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
+            self.device.type,
+            dtype=torch.bfloat16,
+            enabled=self.precision == "bf16" and self._fast is None,
         )
         with torch.inference_mode(), autocast:
             for start in range(0, m, chunk):
                 stop = min(start + chunk, m)
                 qt = torch.from_numpy(q[start:stop]).to(self.device)
                 pt = torch.from_numpy(p[start:stop]).to(self.device)
-                qn, pn, scale = normalise_patches(qt, pt)
-                u = self.model(qn, pn) * scale
+                if self._fast is not None:
+                    u = self._fast(qt, pt)
+                else:
+                    qn, pn, scale = normalise_patches(qt, pt)
+                    u = self.model(qn, pn) * scale
                 out[start:stop] = u.float().cpu().numpy()
                 if progress is not None:
                     progress(stop / m)
@@ -118,12 +144,25 @@ class UDFPredictor:
         return out
 
 
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bfloat16 matmuls run on native units here: CUDA with bf16 support, or a
+    CPU that oneDNN runs bf16 on natively (AVX512-BF16 / AMX; elsewhere it emulates
+    them, slower than fp32)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 def load_predictor(
     weights: str | Path | None = None,
     *,
     device: str = "auto",
     chunk: int | None = None,
-    precision: str = "fp32",
+    precision: str = "auto",
+    fused: bool = True,
+    block: int | None = None,
 ) -> UDFPredictor:
     """The predictor for a weights file; ``None`` loads the shipped checkpoint.
 
@@ -135,12 +174,19 @@ def load_predictor(
     device : str
         ``"auto"`` (CUDA when present, else CPU), ``"cpu"`` or ``"cuda[:i]"``.
     chunk : int
-        Queries per forward pass; default: 16384 on CUDA, on CPU 512 with one torch
-        thread (cache-sized) and 8192 with more.
-    precision : {"fp32", "bf16"}
-        ``"bf16"`` runs the matrix products under bfloat16 autocast (faster on CPUs
-        with bf16 units; the normalisation and the geometric fits stay fp32).
-        Its accuracy cost is in ``benchmarks/bench_udf.py``.
+        Queries per forward pass; default: 16384 on CUDA, 2048 on CPU (fused; the
+        unfused reference: 512 with one torch thread, 8192 with more).
+    precision : {"auto", "fp32", "bf16"}
+        ``"bf16"`` runs the per-point MLP and the attention products in bfloat16
+        (fp32 accumulation; the normalisation, the geometric fits, the query
+        token and the head stay fp32); ``"auto"`` (default) picks it where the
+        hardware has bf16 units (:func:`bf16_is_fast`), else fp32. Its cost in
+        accuracy and its speed are in ``benchmarks/bench_udf.py``.
+    fused : bool
+        The cache-blocked, folded inference path (:class:`~pipeline.udf.model.FusedUDF`,
+        default) or the plain module forward (the reference).
+    block : int, optional
+        Patches per block of the fused per-point MLP (default 32 on CPU).
     """
     path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
     model, meta = load_weights(path)
@@ -150,4 +196,12 @@ def load_predictor(
         "sha256": sha256(path),
         "trained": meta.get("meta", {}),
     }
-    return UDFPredictor(model, device=device, chunk=chunk, precision=precision, info=info)
+    return UDFPredictor(
+        model,
+        device=device,
+        chunk=chunk,
+        precision=precision,
+        fused=fused,
+        block=block,
+        info=info,
+    )

@@ -246,3 +246,143 @@ def flops_per_query(config: ModelConfig) -> int:
         + (ng if config.geo_skip else 0)
     )
     return 2 * (k * per_point + per_patch)
+
+
+class FusedUDF:
+    """Inference-only evaluation of a :class:`LocalUDFNet`, world units in and out.
+
+    Computes the same function as ``normalise_patches`` + ``LocalUDFNet.forward``
+    + scaling back (checked against it in ``tests/pipeline/udf/test_fused.py``),
+    arranged for the CPU:
+
+    * the per-point MLP, which is ~94 % of the FLOPs, runs over blocks of ``block``
+      patches, so its (block * K, width) activations stay in cache (one chunk of
+      8192 patches makes 268 MB tensors: every bias copy, ReLU and max-pool was a
+      trip to memory and the matmuls ran at a third of the floor);
+    * linear maps that meet without a non-linearity are multiplied out once:
+      ``att_k``/``att_q`` and the 1/sqrt(w) scale into one (w, w) map, ``att_v``
+      into the head's first layer;
+    * with ``dtype=torch.bfloat16`` the per-point MLP and the attention products
+      run in bfloat16 (AMX/AVX512-BF16 units), accumulating in fp32; the
+      normalisation, the geometric fits, the query token and the head stay fp32.
+
+    The weights are copied at construction: rebuild it after changing the model.
+    """
+
+    def __init__(self, model: LocalUDFNet, *, dtype: torch.dtype = torch.float32, block: int = 32):
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        self.model = model
+        self.dtype = dtype
+        self.block = block
+        self.k = model.config.k
+        self.n_sorted = model.config.n_sorted
+        with torch.no_grad():
+            w = model.config.width
+            mlp = dtype
+
+            def t(x: Tensor, dt: torch.dtype = torch.float32) -> Tensor:
+                return x.detach().to(dt).t().contiguous()
+
+            self.w1 = model.point1.weight.detach().to(mlp).contiguous()  # (out, in)
+            self.b1 = model.point1.bias.detach().to(mlp)
+            self.w2 = model.point2.weight.detach().to(mlp).contiguous()
+            self.b2 = model.point2.bias.detach().to(mlp)
+            self.w3t, self.b3 = t(model.point3.weight, mlp), model.point3.bias.detach().float()
+            self.w3g = t(model.point3_global.weight)
+            self.q1w, self.q1b = t(model.query1.weight), model.query1.bias.detach().float()
+            self.q2w, self.q2b = t(model.query2.weight), model.query2.bias.detach().float()
+            wk = model.att_k.weight.detach().float()
+            s = 1.0 / math.sqrt(w)
+            self.kw = (model.att_q.weight.detach().float().t() @ wk * s).contiguous()
+            self.kb = model.att_q.bias.detach().float() @ wk * s
+            h1 = model.head[0]
+            hw = h1.weight.detach().float()
+            wv, bv = model.att_v.weight.detach().float(), model.att_v.bias.detach().float()
+            self.h1w = torch.cat([hw[:, :w] @ wv, hw[:, w:]], dim=1).t().contiguous()
+            self.h1b = h1.bias.detach().float() + hw[:, :w] @ bv
+            self.h2w, self.h2b = t(model.head[2].weight), model.head[2].bias.detach().float()
+            self.h3w, self.h3b = t(model.head[4].weight), model.head[4].bias.detach().float()
+            skip = model.skip
+            self.skw = None if skip is None else t(skip.weight)
+            self.skb = None if skip is None else skip.bias.detach().float()
+            self.beta = float(model.out.beta)
+            self.threshold = float(model.out.threshold)
+
+    def __call__(self, queries: Tensor, patches: Tensor) -> Tensor:
+        """UDF in world units.
+
+        Parameters
+        ----------
+        queries : (b, 3) float32
+        patches : (b, k, 3) float32
+
+        Returns
+        -------
+        (b,) float32
+        """
+        b, k, _ = patches.shape
+        centre = (queries + patches.sum(1)) / (k + 1)
+        qc = queries - centre
+        pc = patches - centre[:, None, :]
+        scale = torch.maximum(qc.norm(dim=-1), pc.norm(dim=-1).amax(1)).clamp_min(1e-12)
+        inv = (1.0 / scale)[:, None]
+        qn = qc * inv
+        pn = pc.mul_(inv[:, :, None])
+        vec = pn - qn[:, None, :]
+        dist = vec.norm(dim=-1)
+        x = torch.cat([pn, vec, dist[..., None]], dim=-1).to(self.dtype).view(b * k, 7)
+        near = torch.topk(dist, self.n_sorted, dim=1, largest=False, sorted=True).values
+        geo = geometric_features(qn, pn) if self.model.n_geo else qn[:, :0]
+        tok = torch.empty(b, 3 * self.w1.shape[0], dtype=torch.float32, device=queries.device)
+        pooled, g_out, t_out = tok.chunk(3, dim=1)
+        for s0 in range(0, b, self.block):
+            s1 = min(s0 + self.block, b)
+            self._block(
+                x[s0 * k : s1 * k], qn[s0:s1], geo[s0:s1], pooled[s0:s1], g_out[s0:s1], t_out[s0:s1]
+            )
+        z = torch.relu_(torch.addmm(self.h1b, torch.cat([tok, near, geo], dim=1), self.h1w))
+        z = torch.relu_(torch.addmm(self.h2b, z, self.h2w))
+        z = torch.addmm(self.h3b, z, self.h3w)
+        if self.skw is not None:
+            z = torch.addmm(z, geo, self.skw).add_(self.skb)
+        return torch.nn.functional.softplus(z[:, 0], self.beta, self.threshold) * scale
+
+    def _block(
+        self, x: Tensor, qn: Tensor, geo: Tensor, pooled: Tensor, g_out: Tensor, t_out: Tensor
+    ) -> None:
+        s, k = qn.shape[0], self.k
+        h = _linear_relu(x, self.w1, self.b1)
+        h = _linear_relu(h, self.w2, self.b2)
+        g = _amax_nonneg(h.view(s, k, -1)).float()
+        c3 = torch.addmm(self.b3, g, self.w3g).to(self.dtype)
+        h = torch.mm(h, self.w3t).view(s, k, -1).add_(c3[:, None, :]).relu_()
+        g = _amax_nonneg(h).float()
+        t = torch.relu_(torch.addmm(self.q1b, torch.cat([qn, g, geo], dim=1), self.q1w))
+        t = torch.relu_(torch.addmm(self.q2b, t, self.q2w))
+        key = torch.addmm(self.kb, t, self.kw).to(self.dtype)
+        att = torch.softmax(torch.bmm(h, key[:, :, None])[..., 0].float(), dim=1)
+        pooled.copy_(torch.bmm(att.to(self.dtype)[:, None, :], h)[:, 0])
+        g_out.copy_(g)
+        t_out.copy_(t)
+
+
+_INT_VIEW = {torch.float32: torch.int32, torch.bfloat16: torch.int16}
+_LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+
+
+def _amax_nonneg(h: Tensor) -> Tensor:
+    """``h.amax(1)`` of a non-negative (post-ReLU) tensor, through its bit pattern: the
+    integer order of non-negative IEEE floats is their order, and the integer
+    reduction is vectorised where the bfloat16 one is not."""
+    it = _INT_VIEW.get(h.dtype)
+    if it is None or h.device.type != "cpu":
+        return h.amax(1)
+    return h.view(it).amax(1).view(h.dtype)
+
+
+def _linear_relu(x: Tensor, w: Tensor, b: Tensor) -> Tensor:
+    """``relu(x @ w.T + b)`` (w is (out, in)): one oneDNN kernel on CPU where torch has it."""
+    if _LINEAR_POINTWISE is not None and x.device.type == "cpu":
+        return _LINEAR_POINTWISE(x, w, b, "relu", [], "")
+    return torch.relu_(torch.addmm(b, x, w.t()))

@@ -10,7 +10,7 @@ from pipeline.udf.synthetic import generate
 
 @pytest.fixture(scope="module")
 def predictor():
-    return load_predictor(device="cpu")
+    return load_predictor(device="cpu", precision="fp32")
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +33,15 @@ def test_predict_world_units(predictor, data):
     assert u.shape == (300,) and u.dtype == np.float32
     u2 = predictor.predict(data.queries * 10 + 3, data.patches * 10 + 3)
     np.testing.assert_allclose(u2, 10 * u, rtol=1e-3, atol=1e-5)
+    # bf16 per-point MLP: the fp32 rounding of the normalised coordinates moves a few
+    # values across a bf16 rounding step (<1 % here, 0.2 % on average)
+    bf = load_predictor(device="cpu", precision="bf16")
+    b1, b2 = (
+        bf.predict(data.queries, data.patches),
+        bf.predict(data.queries * 10 + 3, data.patches * 10 + 3),
+    )
+    np.testing.assert_allclose(b2, 10 * b1, rtol=2e-2, atol=1e-4)
+    assert np.abs(b1 - u).mean() < 0.01 * np.abs(u).mean()
 
 
 def test_chunking_does_not_change_values(data):
