@@ -339,7 +339,7 @@ def scans_table(rows: list[dict]) -> str:
     lines.append("")
     lines.append(
         "Distances are one-sided, input points to the mesh, in the scan's units "
-        "(dense-sampling candidates + exact point-triangle distance: an upper bound)."
+        "(exact point-triangle distances)."
     )
     return "\n".join(lines)
 

@@ -98,7 +98,7 @@ def test_scan_filter_and_subsample(scans_dir, tmp_path):
     with pytest.raises(ValueError, match="no_such"):
         find_scans(scans_dir, ["no_such"])
     cfg = ScanSuiteConfig(
-        scans_dir=scans_dir, out=tmp_path, names=["tiny_terrain"], methods=[], max_points=500
+        scans_dir=scans_dir, out=tmp_path, names=["tiny_terrain"], methods=["bpa"], max_points=500
     )
     row = run_scan_suite(cfg, log=lambda s: None)["scans"][0]
     assert row["points"] == 500 and row["points_file"] == 1296 and row["subsampled"]
