@@ -6,6 +6,7 @@ import argparse
 import os
 import shlex
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -96,7 +97,6 @@ def _command_line(args: argparse.Namespace, suite: str) -> str:
 
 def _run_scans(args: argparse.Namespace) -> int:
     """``--suite scans``: every real scan x (ours, poisson, bpa), written to scans.md/.json."""
-    from pipeline.evaluation.report import update_readme
     from pipeline.evaluation.scans import (
         SCAN_METHODS,
         SCAN_TIMEOUT_S,
@@ -109,10 +109,6 @@ def _run_scans(args: argparse.Namespace) -> int:
     )
     from pipeline.evaluation.suite import load_records
 
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
     scans = args.scans or _shared_data() / "scans"
     out = args.out or Path("results") / "scans"
     cfg = ScanSuiteConfig(
@@ -128,37 +124,49 @@ def _run_scans(args: argparse.Namespace) -> int:
         command=_command_line(args, "scans"),
         **({"max_points": args.max_points} if args.max_points else {}),
     )
-    try:
+
+    def produce() -> dict:
         cfg.validate()
         if args.report_only:
             data = load_records(out / "scans.json")
             write_scan_report(data, out)
-        else:
-            data = run_scan_suite(cfg, log=lambda s: print(s, flush=True))
+            return data
+        return run_scan_suite(cfg, log=lambda s: print(s, flush=True))
+
+    return _publish(
+        args, out / "scans.md", produce, scans_readme_section, begin=SCANS_BEGIN, end=SCANS_END
+    )
+
+
+def _publish(args, md: Path, produce: Callable[[], dict], section, **markers) -> int:
+    """Run ``produce``, then rewrite the README block (``--readme``) from its data with
+    ``section(data, link to md)``; an option or data error is exit code 2."""
+    from pipeline.evaluation.report import update_readme
+
+    try:
+        data = produce()
         if args.readme:
-            link = os.path.relpath(out / "scans.md", args.readme.parent)
-            update_readme(
-                args.readme, scans_readme_section(data, link), begin=SCANS_BEGIN, end=SCANS_END
-            )
+            link = os.path.relpath(md, args.readme.parent)
+            update_readme(args.readme, section(data, link), **markers)
             print(f"updated {args.readme}")
     except (ValueError, FileNotFoundError) as exc:
         print(f"geola eval: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {out}/scans.md")
+    print(f"wrote {md}")
     return 0
 
 
 def _run(args: argparse.Namespace) -> int:
-    from pipeline.evaluation.report import readme_section, update_readme
+    from pipeline.evaluation.report import readme_section
     from pipeline.evaluation.suite import SuiteConfig, load_records, run_suite, write_report
 
     suite = "quick" if args.quick else args.suite
-    if suite == "scans":
-        return _run_scans(args)
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
+    if suite == "scans":
+        return _run_scans(args)
     data = None if (args.meshes and (args.scans or args.no_scans)) else _shared_data()
     meshes = args.meshes or data / "meshes"
     scans = None if args.no_scans else (args.scans or data / "scans")
@@ -178,7 +186,8 @@ def _run(args: argparse.Namespace) -> int:
         scans=False if args.no_scans else None,
         command=_command_line(args, suite),
     )
-    try:
+
+    def produce() -> dict:
         cfg.validate()
         if args.report_only:
             rec = load_records(out / "records.json")
@@ -194,21 +203,13 @@ def _run(args: argparse.Namespace) -> int:
                     (v, s) for v in cfg.variants for s in rec["floors"] if (v, s) not in done
                 ]
                 cfg.extra["interrupted"] = True
-            data = write_report(
+            return write_report(
                 cfg,
                 rec["records"],
                 rec["floors"],
                 rec.get("scans", []),
                 runtime=rec.get("meta", {}).get("runtime_s", rec.get("elapsed_s", 0.0)),
             )
-        else:
-            data = run_suite(cfg, log=lambda s: print(s, flush=True))
-        if args.readme:
-            link = os.path.relpath(out / "summary.md", args.readme.parent)
-            update_readme(args.readme, readme_section(data, link))
-            print(f"updated {args.readme}")
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"geola eval: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}/summary.md")
-    return 0
+        return run_suite(cfg, log=lambda s: print(s, flush=True))
+
+    return _publish(args, out / "summary.md", produce, readme_section)
