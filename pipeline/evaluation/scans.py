@@ -174,17 +174,17 @@ def run_scan_suite(cfg: ScanSuiteConfig, *, log: Callable[[str], None] = print) 
         row: dict = {"scan": path.name, "runs": {}}
         try:
             cloud = read_points(path)
+            pts = _subsample(cloud.points, cfg.max_points)
+            s = scan_spacing(pts)
         except Exception as exc:  # an unreadable scan fails every method, reported
             reason = f"read: {exc}"
             row["runs"] = {m: {"status": "failed", "reason": reason} for m in cfg.methods}
             rows.append(row)
             log(f"scan {path.name:36s} FAILED to read: {exc}")
             continue
-        pts = _subsample(cloud.points, cfg.max_points)
-        row.update(points_file=len(cloud.points), points=len(pts))
+        row.update(points_file=len(cloud.points), points=len(pts), spacing=s)
         row["subsampled"] = len(pts) < len(cloud.points)
         row["extent"] = float(np.ptp(pts, axis=0).max())
-        row["spacing"] = s = scan_spacing(pts)
         panels: list = [("input", pts, None)]
         for method in cfg.methods:
             run = run_scan_method(method, pts, cfg)
