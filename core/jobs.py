@@ -26,12 +26,15 @@ class JobState(StrEnum):
     QUEUED = "queued"
     RUNNING = "running"
     SUCCEEDED = "succeeded"
+    DEGRADED = "degraded"  # a mesh was made and stored, but its self-check failed
     FAILED = "failed"
     CANCELLED = "cancelled"
 
 
 #: The states a job ends in (everything but queued and running).
 TERMINAL: frozenset[JobState] = frozenset(JobState) - {JobState.QUEUED, JobState.RUNNING}
+#: The states whose mesh and report are stored and downloadable.
+HAS_OUTPUTS: frozenset[JobState] = frozenset({JobState.SUCCEEDED, JobState.DEGRADED})
 MESH_FORMATS = ("ply", "obj", "glb")
 #: Content type of a stored output by suffix (uploads by the worker, downloads by the API).
 CONTENT_TYPES = {
@@ -111,6 +114,7 @@ class JobRecord(BaseModel):
     counts: dict[str, int] = Field(default_factory=dict)
     metrics: dict[str, Any] = Field(default_factory=dict)
     error: str | None = None
+    warnings: list[str] = Field(default_factory=list)  # a degraded result's self-check reasons
     created_at: str = Field(default_factory=now_iso)
     started_at: str | None = None
     finished_at: str | None = None
@@ -201,13 +205,16 @@ class JobStore:
         self,
         tenant: str,
         *,
-        state: str | None = None,
+        state: str | frozenset[str] | None = None,
         tag: str | None = None,
         name: str | None = None,
         cursor: str | None = None,
         limit: int = 50,
     ) -> tuple[list[JobRecord], str | None]:
-        """One page of a tenant's jobs, newest first, filtered; returns (page, next cursor)."""
+        """One page of a tenant's jobs, newest first, filtered; returns (page, next cursor).
+
+        ``state`` is one state or a set of them (e.g. :data:`HAS_OUTPUTS`)."""
+        states = {state} if isinstance(state, str) else set(state or ())
         out: list[JobRecord] = []
         last = None
         for job_id in self.iter_ids(tenant, after=cursor):
@@ -215,7 +222,7 @@ class JobStore:
             rec = self.get(tenant, job_id)
             if rec is None:
                 continue
-            if state and rec.state != state:
+            if states and rec.state not in states:
                 continue
             if tag and tag not in rec.tags:
                 continue

@@ -7,8 +7,13 @@ merge, the reaper's requeue), so the rules live in one place::
     queued ──start──▶ running ──succeed──▶ succeeded
       │  ▲              │ │ ▲
       │  └───requeue────┘ │ └─start (redelivered)
-      │                   ├──fail──▶ failed ────┐
-      └──cancel/fail──────┴─cancel─▶ cancelled ─┴─retry──▶ queued
+      │                   ├──degrade─▶ degraded ──┐
+      │                   ├──fail──▶ failed ──────┤
+      └──cancel/fail──────┴─cancel─▶ cancelled ───┴─retry──▶ queued
+
+``degraded`` is a result that was stored (mesh and report, downloadable like a
+succeeded job's) whose self-check (``report["self_check"]``) failed: its
+reasons are in ``warnings`` and ``error``, so it is never shown as a success.
 
 A refused change raises :class:`TransitionRefused` before anything is touched,
 so a caller inside ``JobStore.update`` writes nothing: a refused retry keeps a
@@ -18,7 +23,7 @@ Cancel (:func:`cancel`): a queued job ends ``cancelled`` at once; a running job
 gets ``cancel_requested`` and its worker stops it (the live flag in Redis is
 what the worker polls); a finished job is left as it is (refused, unless a
 cancel was already requested: asking twice is not a conflict).
-Retry (:func:`retry`): only a failed or cancelled job, back to ``queued`` with
+Retry (:func:`retry`): only a failed, degraded or cancelled job, back to ``queued`` with
 its error, timestamps and cancel request cleared.
 """
 
@@ -42,10 +47,11 @@ __all__ = [
     "retry",
 ]
 
-Q, R, S, F, C = (
+Q, R, S, D, F, C = (
     JobState.QUEUED,
     JobState.RUNNING,
     JobState.SUCCEEDED,
+    JobState.DEGRADED,
     JobState.FAILED,
     JobState.CANCELLED,
 )
@@ -54,6 +60,7 @@ Q, R, S, F, C = (
 class Event(StrEnum):
     START = "start"  # a worker (or the tiled fan-out) begins; also a redelivery of a running job
     SUCCEED = "succeed"  # outputs stored
+    DEGRADE = "degrade"  # outputs stored, but the result's self-check failed
     FAIL = "fail"  # the pipeline, the tiling, storage or the broker gave up
     CANCEL = "cancel"  # a queued job cancelled by the API, a flagged job stopped by its worker
     REQUEUE = "requeue"  # the reaper: the worker holding the job died
@@ -70,10 +77,11 @@ class Transition:
 TRANSITIONS: dict[Event, Transition] = {
     Event.START: Transition(frozenset({Q, R}), R),
     Event.SUCCEED: Transition(frozenset({R}), S),
+    Event.DEGRADE: Transition(frozenset({R}), D),
     Event.FAIL: Transition(frozenset({Q, R}), F),
     Event.CANCEL: Transition(frozenset({Q, R}), C),
     Event.REQUEUE: Transition(frozenset({R}), Q),
-    Event.RETRY: Transition(frozenset({F, C}), Q),
+    Event.RETRY: Transition(frozenset({F, C, D}), Q),
 }
 
 
@@ -97,6 +105,7 @@ def apply(
     error: str | None = None,
     worker: str | None = None,
     count_attempt: bool = False,
+    warnings: list[str] | None = None,
 ) -> JobRecord:
     """Apply ``event`` to ``rec`` in place (state, stage, progress, timestamps, error,
     cancel request, attempts); TransitionRefused, with ``rec`` untouched, when the
@@ -113,12 +122,17 @@ def apply(
     if event is Event.START:
         rec.stage, rec.progress = stage or "fetch", 0.0
         rec.started_at, rec.finished_at, rec.error = now_iso(), None, None
+        rec.warnings = []
         if count_attempt:
             rec.attempts += 1
         if worker is not None:
             rec.worker = worker
     elif event is Event.SUCCEED:
         rec.stage, rec.progress, rec.finished_at = "done", 100.0, now_iso()
+    elif event is Event.DEGRADE:
+        rec.stage, rec.progress, rec.finished_at = "done", 100.0, now_iso()
+        rec.warnings = list(warnings or [])
+        rec.error = error or "degraded result: " + "; ".join(rec.warnings)
     elif event is Event.FAIL:
         rec.error, rec.finished_at = error, now_iso()
     elif event is Event.CANCEL:
@@ -127,7 +141,7 @@ def apply(
         rec.stage = stage or "requeued after worker loss"
     elif event is Event.RETRY:
         rec.stage, rec.progress = "queued", 0.0
-        rec.error, rec.cancel_requested = None, False
+        rec.error, rec.cancel_requested, rec.warnings = None, False, []
         rec.started_at = rec.finished_at = None
     return rec
 
@@ -156,6 +170,6 @@ def retry(rec: JobRecord) -> JobRecord:
         raise TransitionRefused(
             rec,
             Event.RETRY,
-            f"only failed or cancelled jobs can be retried; this one is {rec.state}",
+            f"only failed, degraded or cancelled jobs can be retried; this one is {rec.state}",
         )
     return apply(rec, Event.RETRY)

@@ -8,16 +8,19 @@ redelivered job overwrites the same objects and never adds a second copy.
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from core.jobs import TERMINAL, JobRecord, JobState, JobStore, parse_time
 from core.lifecycle import Event, TransitionRefused, apply
+from core.storage import TransientStorageError
 
 log = logging.getLogger("geola.worker")
 
@@ -170,6 +173,12 @@ def run_job(
     hb.start()
     try:
         return _run_leased(rec, settings=settings, store=store, live=live, owner=owner, hb=hb)
+    except TransientStorageError:
+        raise  # the task retries with backoff, then fails the job
+    except Exception as exc:  # anything else (metrics, GT scoring, storing): the job ends
+        log.exception("job %s failed outside the pipeline", job_id)
+        finish_job(store, live, rec, Event.FAIL, error=_reason(exc))
+        return "failed"
     finally:
         hb.stopped.set()
         live.release_run(job_id, token)
@@ -235,7 +244,10 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
                 cloud.points, v - cloud.offset, f, max_points=settings.metrics_max_points
             )
         if gt_path is not None:
-            quality["gt"] = gt_scores(v, f, str(gt_path), n_samples=settings.gt_metric_samples)
+            try:
+                quality["gt"] = gt_scores(v, f, str(gt_path), n_samples=settings.gt_metric_samples)
+            except Exception as exc:
+                raise RuntimeError(f"GT scoring against {rec.gt.filename} failed: {exc}") from exc
         dist = vertex_distances(cloud.points, v - cloud.offset)  # confidence, per vertex
         quality["vertex_distance"] = summarise(dist)
         preview = preview_points(cloud.points + cloud.offset, tmpd / "preview-points.ply")
@@ -270,9 +282,16 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
     counts.setdefault("faces", int(len(f)))
     counts["points_input"] = int(len(cloud.points))
 
+    check = quality.get("self_check") or {}
+    reasons = [str(x) for x in check.get("reasons") or []]
+    degraded = check.get("status") == "degraded"
+
     def done(r: JobRecord):
         try:
-            apply(r, Event.SUCCEED)
+            if degraded:
+                apply(r, Event.DEGRADE, warnings=reasons or ["self-check failed"])
+            else:
+                apply(r, Event.SUCCEED)
         except TransitionRefused:
             return False
         r.timings.update({k: round(x, 4) for k, x in timings.items()})
@@ -289,9 +308,37 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
         return "skipped: deleted while running"
     live.clear_progress(rec.id)
     live.forget_active(rec.id)
-    if final.state != JobState.SUCCEEDED:
+    if final.state not in (JobState.SUCCEEDED, JobState.DEGRADED):
         return f"skipped: job {final.state} meanwhile"
-    return "succeeded"
+    return str(final.state)
+
+
+def _reason(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"[:2000]
+
+
+def ends_job(what: str, *, clear_cancel: bool = True) -> Callable:
+    """Decorate a task body ``fn(tenant, job_id, ..., store=, live=, ...)`` so that any
+    exception ends the job ``failed`` with ``what`` and the reason (never a job left
+    ``running`` for ever), then returns "failed"."""
+
+    def wrap(fn: Callable) -> Callable:
+        @functools.wraps(fn)
+        def run(tenant: str, job_id: str, *args, **kwargs):
+            try:
+                return fn(tenant, job_id, *args, **kwargs)
+            except Exception as exc:
+                log.exception("job %s: %s failed", job_id, what)
+                store, live = kwargs["store"], kwargs["live"]
+                rec = store.get(tenant, job_id)
+                if rec is not None:
+                    error = f"{what} failed: {_reason(exc)}"
+                    finish_job(store, live, rec, Event.FAIL, error=error, clear_cancel=clear_cancel)
+                return "failed"
+
+        return run
+
+    return wrap
 
 
 def finish_job(

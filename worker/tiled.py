@@ -38,7 +38,7 @@ from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 
 from .outputs import job_config, store_outputs
-from .runner import finish_job
+from .runner import ends_job, finish_job
 
 log = logging.getLogger("geola.worker.tiled")
 
@@ -71,6 +71,7 @@ def _finish_tiled(store: Any, live: Any, rec: Any, event: Event, error: str) -> 
     finish_job(store, live, rec, event, error=error, clear_cancel=False)
 
 
+@ends_job("tiling", clear_cancel=False)
 def fan_out(
     tenant: str,
     job_id: str,
@@ -138,6 +139,7 @@ def fan_out(
     return f"fanned out: {len(names)} tiles"
 
 
+@ends_job("a tile task", clear_cancel=False)
 def run_tile(
     tenant: str,
     job_id: str,
@@ -199,6 +201,7 @@ def run_tile(
     return f"tile {name} done ({done}/{total})"
 
 
+@ends_job("merging the tiles", clear_cancel=False)
 def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any) -> str:
     """The chord callback: merge the tile meshes, store mesh(es), report and
     optional per-tile meshes, and mark the job succeeded."""
@@ -248,15 +251,23 @@ def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any)
             workers="celery",
         )
         report["job"] = {"id": rec.id, "input": rec.input.filename, "tiled": True}
+        check = merged_self_check(store, manifest, merged, prefix, d)
+        report["self_check"] = check
         artifacts = store_outputs(
             store.storage, rec, merged.vertices, merged.faces, report, d, extra=extra
         )
 
+    degraded = check["status"] == "degraded"
+
     def done(r):
         try:
-            apply(r, Event.SUCCEED)
+            if degraded:
+                apply(r, Event.DEGRADE, warnings=list(check["reasons"]) or ["self-check failed"])
+            else:
+                apply(r, Event.SUCCEED)
         except TransitionRefused:
             return False  # cancelled or failed by a sibling meanwhile
+        r.metrics["self_check"] = check
         r.timings.update({"merge": round(merge_s, 4), "tiles_sum": round(tiles_sum, 4)})
         r.counts.update(
             {
@@ -268,10 +279,34 @@ def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any)
         r.artifacts = [a for a in r.artifacts if a.kind in ("input", "gt")] + artifacts
         return r
 
-    store.update(tenant, job_id, done)
+    final = store.update(tenant, job_id, done)
     live.clear_progress(job_id)
     live.forget_active(job_id)
-    return "succeeded"
+    return str(final.state) if final is not None else "skipped: deleted"
+
+
+def merged_self_check(store: Any, manifest: Any, merged: Any, prefix: str, d: Path) -> dict:
+    """The self-check of the merged mesh against the tiles' points (the tiled path
+    has no scan-wide one): coverage and precision at the plan's voxel."""
+    from pipeline.selfcheck import MAX_POINTS, self_check
+
+    rng = np.random.default_rng(0)
+    parts = []
+    per_tile = max(1, MAX_POINTS // max(len(manifest.tiles), 1))
+    for e in manifest.tiles:
+        path = manifest.directory / e.file
+        if not path.exists():
+            store.storage.get_file(prefix + e.file, path)
+        pts = manifest.points(e, mmap=True)
+        if len(pts) > per_tile:
+            pts = pts[np.sort(rng.choice(len(pts), per_tile, replace=False))]
+        parts.append(np.asarray(pts, dtype=np.float64))
+    points = np.concatenate(parts) if parts else np.zeros((0, 3))
+    offset = np.asarray(manifest.plan.offset, dtype=np.float64)
+    check = self_check(
+        points, np.asarray(merged.vertices) - offset, merged.faces, voxel=manifest.plan.voxel
+    )
+    return check.as_dict()
 
 
 # Celery wiring -----------------------------------------------------------------

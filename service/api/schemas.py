@@ -31,7 +31,10 @@ class JobPublic(BaseModel):
     id: str
     name: str | None
     tags: list[str]
-    state: str
+    state: JobState = Field(
+        description="queued, running, succeeded, degraded (a mesh whose self-check failed: "
+        "downloadable, reasons in warnings), failed, cancelled"
+    )
     stage: str | None
     progress: float = Field(description="percent, 0-100")
     options: dict[str, Any]
@@ -43,9 +46,13 @@ class JobPublic(BaseModel):
     )
     counts: dict[str, int]
     metrics: dict[str, Any] = Field(
-        description="quality: mesh stats, input_to_mesh distance, gt scores (cd, f1, nc)"
+        description="quality: mesh stats, input_to_mesh distance, gt scores (cd, f1, nc), "
+        "self_check (coverage, precision, tolerance, spacing, points_checked, status, reasons)"
     )
     error: str | None
+    warnings: list[str] = Field(
+        default_factory=list, description="why a degraded result is degraded (self-check reasons)"
+    )
     created_at: str
     started_at: str | None
     finished_at: str | None
@@ -105,8 +112,8 @@ class UploadCreated(BaseModel):
 
 class DownloadRequest(BaseModel):
     ids: list[str] = Field(
-        default_factory=list, description="job ids (all must be yours and succeeded)"
+        default_factory=list, description="job ids (all must be yours and succeeded or degraded)"
     )
-    tag: str | None = Field(default=None, description="or: every succeeded job with this tag")
+    tag: str | None = Field(default=None, description="or: every succeeded or degraded job with this tag")
     formats: list[MeshFormat] = Field(default_factory=lambda: ["ply"])
     include_report: bool = True

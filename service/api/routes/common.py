@@ -7,7 +7,7 @@ from pathlib import Path
 
 from fastapi import HTTPException
 
-from core.jobs import InputFile, JobRecord, JobState
+from core.jobs import HAS_OUTPUTS, InputFile, JobRecord
 
 from ..deps import Services
 from ..options import PUBLIC
@@ -50,8 +50,11 @@ def get_record(services: Services, tenant: str, job_id: str) -> JobRecord:
 
 
 def require_succeeded(rec: JobRecord) -> None:
-    if rec.state != JobState.SUCCEEDED:
-        raise HTTPException(409, f"job {rec.id} is {rec.state}, not succeeded: no mesh yet")
+    """A succeeded or degraded job (both have their mesh and report stored); else 409."""
+    if rec.state not in HAS_OUTPUTS:
+        raise HTTPException(
+            409, f"job {rec.id} is {rec.state}, not succeeded or degraded: no mesh"
+        )
 
 
 __all__ = [

@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import StreamingResponse
 from zipstream import ZipStream
 
-from core.jobs import JobRecord, JobState
+from core.jobs import HAS_OUTPUTS, JobRecord
 from core.storage import Storage
 
 from ..deps import ServicesDep, TenantDep
@@ -46,26 +46,26 @@ def bulk_download(
             rec = services.store.get(tenant, job_id)
             if rec is None:
                 missing.append(job_id)
-            elif rec.state != JobState.SUCCEEDED:
+            elif rec.state not in HAS_OUTPUTS:
                 unfinished.append(f"{job_id} ({rec.state})")
             else:
                 recs.append(rec)
         if missing:
             raise HTTPException(404, f"no such job(s): {', '.join(missing)}")
         if unfinished:
-            raise HTTPException(409, f"not succeeded: {', '.join(unfinished)}")
+            raise HTTPException(409, f"not succeeded or degraded: {', '.join(unfinished)}")
     if body.tag:
         seen = {r.id for r in recs}
         cursor = None
         while True:
             page, cursor = services.store.list(
-                tenant, tag=body.tag, state=JobState.SUCCEEDED, cursor=cursor, limit=200
+                tenant, tag=body.tag, state=HAS_OUTPUTS, cursor=cursor, limit=200
             )
             recs += [r for r in page if r.id not in seen]
             if cursor is None or len(recs) > MAX_JOBS:
                 break
         if not recs:
-            raise HTTPException(404, f"no succeeded jobs with tag {body.tag!r}")
+            raise HTTPException(404, f"no succeeded or degraded jobs with tag {body.tag!r}")
     zs = ZipStream(sized=True)
     for rec in recs:
         names = [f"mesh.{f}" for f in body.formats] + (
