@@ -11,6 +11,11 @@ if [ ! -x .venv/bin/python ]; then
 fi
 spec="."
 [ -n "$extras" ] && spec=".[${extras}]"
+# The dashboard (served at / by the API): three.js from the npm registry, vendored
+# into service/dashboard/static/vendor/ (idempotent, offline afterwards).
+case ",$extras," in
+    *,service,*) bash scripts/build_dashboard.sh || echo "install.sh: dashboard not built (the API works without it)" >&2 ;;
+esac
 stamp=".venv/.geola-install-$(echo "$extras" | tr ',' '-')"
 digest="$(sha256sum pyproject.toml | cut -c1-16)"
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$digest" ]; then

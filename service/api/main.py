@@ -17,6 +17,7 @@ from core.live import Live
 from core.storage import make_storage
 from core.tasks import make_celery
 
+from ..dashboard import mount as mount_dashboard
 from ..keys import KeyRegistry
 from .deps import Services
 from .routes import downloads, health, jobs, uploads
@@ -54,6 +55,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(uploads.router)
     app.include_router(downloads.router)
     app.include_router(health.router)
+    mount_dashboard(app)  # GET / and its static files (service/dashboard/)
     return app
 
 
