@@ -49,6 +49,8 @@ class Settings(BaseSettings):
     # uploads and downloads
     max_upload_bytes: int = 2 * 1024**3
     spool_dir: Path | None = None  # temp files for uploads; None = the system temp dir
+    validate_full_bytes: int = 64 * 1024**2  # larger scans: header + sample at the edge
+    validate_concurrency: int = 2  # validations at once per API process (bounds memory)
     upload_part_bytes: int = 16 * 1024**2
     presign_expiry_s: int = 3600
     download_redirect: bool = False  # True: mesh downloads redirect to presigned S3 URLs

@@ -114,6 +114,8 @@ class DownloadRequest(BaseModel):
     ids: list[str] = Field(
         default_factory=list, description="job ids (all must be yours and succeeded or degraded)"
     )
-    tag: str | None = Field(default=None, description="or: every succeeded or degraded job with this tag")
+    tag: str | None = Field(
+        default=None, description="or: every succeeded or degraded job with this tag"
+    )
     formats: list[MeshFormat] = Field(default_factory=lambda: ["ply"])
     include_report: bool = True

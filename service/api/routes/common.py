@@ -52,9 +52,7 @@ def get_record(services: Services, tenant: str, job_id: str) -> JobRecord:
 def require_succeeded(rec: JobRecord) -> None:
     """A succeeded or degraded job (both have their mesh and report stored); else 409."""
     if rec.state not in HAS_OUTPUTS:
-        raise HTTPException(
-            409, f"job {rec.id} is {rec.state}, not succeeded or degraded: no mesh"
-        )
+        raise HTTPException(409, f"job {rec.id} is {rec.state}, not succeeded or degraded: no mesh")
 
 
 __all__ = [

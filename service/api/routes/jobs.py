@@ -14,7 +14,7 @@ from core.jobs import InputFile, JobRecord, JobState, content_type, new_job_id
 from core.lifecycle import Event, TransitionRefused
 
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
-from ...validation import InvalidUpload, validate_mesh, validate_scan
+from ...validation import InvalidUpload, ValidationBusy, validate_mesh, validate_upload
 from ..deps import Services, ServicesDep, TenantDep
 from ..options import MeshFormat, form_schema, from_form, job_options
 from ..schemas import JobList, JobPublic
@@ -102,7 +102,7 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
         filename = safe_filename(scan.filename)
         try:
             info = await run_in_threadpool(
-                validate_scan, scan.path, filename=filename, size=scan.size
+                validate_upload, s, scan.path, filename=filename, size=scan.size
             )
             gt_file = form.files.get("gt_mesh")
             if gt_file is not None:
@@ -112,6 +112,8 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
                 )
         except InvalidUpload as exc:
             raise HTTPException(422, str(exc)) from None
+        except ValidationBusy as exc:
+            raise HTTPException(503, str(exc), headers={"Retry-After": "5"}) from None
         validated = time.perf_counter() - t1
         job_id = new_job_id()
         prefix = f"jobs/{tenant}/{job_id}/"

@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from core.jobs import InputFile, new_job_id, now_iso, valid_job_id
 from core.storage import NotFound
 
-from ...validation import InvalidUpload, validate_scan
+from ...validation import InvalidUpload, ValidationBusy, validate_upload
 from ..deps import Services, ServicesDep, TenantDep
 from ..options import job_options
 from ..schemas import UploadCreate, UploadCreated, UploadPart
@@ -136,9 +136,11 @@ def _finish(services: Services, tenant: str, up: dict) -> tuple[int, str | None]
         local = Path(tmp) / up["filename"]
         storage.get_file(up["key"], local)
         try:
-            info = validate_scan(local, filename=up["filename"], size=size)
+            info = validate_upload(s, local, filename=up["filename"], size=size)
         except InvalidUpload as exc:
             return 422, str(exc)
+        except ValidationBusy as exc:
+            raise HTTPException(503, str(exc), headers={"Retry-After": "5"}) from None
     validated = time.perf_counter() - t0
     inp = InputFile(
         key=up["key"], filename=up["filename"], format=info.format, bytes=size, points=info.points

@@ -9,7 +9,7 @@ import httpx
 import numpy as np
 import trimesh
 
-TERMINAL = {"succeeded", "failed", "cancelled"}
+TERMINAL = {"succeeded", "degraded", "failed", "cancelled"}
 
 
 def submit(
