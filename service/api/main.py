@@ -19,6 +19,7 @@ from core.tasks import make_celery
 
 from ..dashboard import mount as mount_dashboard
 from ..keys import KeyRegistry
+from ..metrics import install as install_metrics
 from .deps import Services
 from .routes import downloads, health, jobs, uploads
 
@@ -56,6 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(downloads.router)
     app.include_router(health.router)
     mount_dashboard(app)  # GET / and its static files (service/dashboard/)
+    install_metrics(app)  # GET /metrics, request timings (service/metrics.py)
     return app
 
 
