@@ -81,6 +81,15 @@ export function parsePly(buffer) {
   return out;
 }
 
+// [min, max] corners of flat xyz positions
+function bounds(p) {
+  const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < p.length; i += 3) for (let a = 0; a < 3; a++) {
+    lo[a] = Math.min(lo[a], p[i + a]); hi[a] = Math.max(hi[a], p[i + a]);
+  }
+  return [lo, hi];
+}
+
 // Vertex clustering on a grid, coarser until the mesh has at most maxFaces
 // faces: positions are cluster means, values cluster maxima (a decimated mesh
 // never looks closer to the points than it is).
@@ -88,10 +97,7 @@ export function decimate(mesh, maxFaces = MAX_DISPLAY_FACES) {
   const nf = mesh.faces.length / 3;
   if (nf <= maxFaces) return { ...mesh, decimated: false };
   const p = mesh.positions, n = p.length / 3;
-  const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
-  for (let i = 0; i < n; i++) for (let a = 0; a < 3; a++) {
-    lo[a] = Math.min(lo[a], p[3 * i + a]); hi[a] = Math.max(hi[a], p[3 * i + a]);
-  }
+  const [lo, hi] = bounds(p);
   const ext = Math.max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
   let g = Math.ceil(Math.sqrt(maxFaces / 2) * 1.5);
   for (;;) {
@@ -178,10 +184,7 @@ export class Viewer {
 
   setMesh(mesh, stops) {
     const p = mesh.positions, n = p.length / 3;
-    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
-    for (let i = 0; i < n; i++) for (let a = 0; a < 3; a++) {
-      lo[a] = Math.min(lo[a], p[3 * i + a]); hi[a] = Math.max(hi[a], p[3 * i + a]);
-    }
+    const [lo, hi] = bounds(p);
     this.origin = lo.map((l, a) => (l + hi[a]) / 2);
     const geom = new THREE.BufferGeometry();
     geom.setAttribute('position', new THREE.BufferAttribute(this.local(p), 3));
