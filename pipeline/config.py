@@ -40,6 +40,7 @@ __all__ = [
     "ReconstructConfig",
     "RuntimeConfig",
     "SamplingConfig",
+    "AUTO",
     "check_resolution",
     "check_voxel",
 ]
@@ -79,8 +80,17 @@ REFERENCE_RESOLUTION = 256
 MIN_RESOLUTION = 8
 
 
-def check_resolution(resolution: object, *, maximum: int | None = None) -> int:
-    """The resolution as an int, or ConfigError (the pipeline's rule: even, >= 8)."""
+#: The resolution value that lets the data choose the grid (:mod:`pipeline.scale`).
+AUTO = "auto"
+
+
+def check_resolution(
+    resolution: object, *, maximum: int | None = None, allow_auto: bool = False
+) -> int | str:
+    """The resolution as an int (or "auto" where allowed), or ConfigError (the
+    pipeline's rule: even, >= 8)."""
+    if allow_auto and isinstance(resolution, str) and resolution.strip().lower() == AUTO:
+        return AUTO
     if isinstance(resolution, bool) or not isinstance(resolution, int | float | str):
         raise ConfigError(f"resolution must be an even integer >= 8, got {resolution!r}")
     try:
@@ -128,19 +138,31 @@ def _fail(name: str, value: Any, rule: str) -> None:
 class SamplingConfig:
     """Where the queries go and which points each one sees."""
 
-    resolution: int = _opt(
-        256, "fine-grid resolution (even, >= 8): resolution - 1 sites per axis", public=True
+    resolution: int | str = _opt(
+        AUTO,
+        "fine-grid resolution (even, >= 8: resolution - 1 sites per axis), or 'auto': the "
+        "grid the scan's spacing and noise support, at most max_resolution",
+        public=True,
     )
+    max_resolution: int = _opt(256, "the finest grid 'auto' may pick")
     min_neighbours: int = _opt(5, "a query needs more than this many points within r0 (LoSF: 5)")
     gather_k: int = _opt(256, "nearest points gathered per query (patches subsample them)")
     refine_threshold: float | None = _opt(
         0.05, "adaptive: coarse queries with sigma above this refine their 3x3x3 block (None: off)"
     )
+    scale_k: int = _opt(
+        16,
+        "patch radius at least scale_c x the distance to the k-th nearest point, so thin parts "
+        "of a scan keep full patches (0: the paper's fixed r0)",
+    )
+    scale_c: float = _opt(1.0, "factor on the k-th neighbour distance (see scale_k)")
+    scale_cap: float = _opt(3.0, "the data-scaled radius is at most this many r0")
     outliers: OutlierMode = _opt(OutlierMode.AUTO, "drop stray points before patching (auto|off)")
     seed: int = _opt(0, "seed of the random patch subsets")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "resolution", check_resolution(self.resolution))
+        object.__setattr__(self, "resolution", check_resolution(self.resolution, allow_auto=True))
+        object.__setattr__(self, "max_resolution", check_resolution(self.max_resolution))
         if not isinstance(self.min_neighbours, int) or self.min_neighbours < 0:
             _fail("min_neighbours", self.min_neighbours, "an integer >= 0")
         if not isinstance(self.gather_k, int) or self.gather_k < self.min_neighbours + 1:
@@ -149,6 +171,12 @@ class SamplingConfig:
         if t is not None and not (isinstance(t, int | float) and math.isfinite(t) and t >= 0):
             _fail("refine_threshold", t, "a finite number >= 0 or None")
         object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
+        if isinstance(self.scale_k, bool) or not isinstance(self.scale_k, int) or self.scale_k < 0:
+            _fail("scale_k", self.scale_k, "an integer >= 0 (0: off)")
+        for name in ("scale_c", "scale_cap"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < math.inf):
+                _fail(name, v, "a finite number > 0")
         if not isinstance(self.seed, int):
             _fail("seed", self.seed, "an integer")
 
@@ -312,20 +340,28 @@ class ReconstructConfig:
     # -- derived values -------------------------------------------------------
     @property
     def resolution(self) -> int:
-        return self.sampling.resolution
+        """The grid's resolution; with "auto", the finest the run may pick (what
+        a tile plan or an overlap must allow for). :attr:`auto_resolution` tells."""
+        r = self.sampling.resolution
+        return self.sampling.max_resolution if r == AUTO else int(r)
+
+    @property
+    def auto_resolution(self) -> bool:
+        return self.sampling.resolution == AUTO
 
     @property
     def r0(self) -> float:
         """r0 at this config's resolution, unit-cube units."""
-        return self.radius.r0_at(self.sampling.resolution)
+        return self.radius.r0_at(self.resolution)
 
     @property
     def max_patch_radius(self) -> float:
         """The largest patch radius any query may use (unit-cube units): what a
         tile's overlap and the neighbour gathering must cover."""
-        if self.mode is Mode.BASELINE:
-            return self.r0
-        return self.r0 * self.radius.max_factor
+        factor = 1.0 if self.mode is Mode.BASELINE else self.radius.max_factor
+        if self.sampling.scale_k:  # the data-scaled radius may exceed r0 s_max
+            factor = max(factor, self.sampling.scale_cap)
+        return self.r0 * factor
 
     # -- flat views -------------------------------------------------------------
     @classmethod

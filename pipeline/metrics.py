@@ -430,11 +430,12 @@ def scan_spacing(points: np.ndarray) -> float:
     """A scan's spacing s: the median distance from a point to its 4th nearest
     neighbour. The 4th, not the 1st, so the near-duplicate pairs that
     overlapping strips and multiple returns leave do not shrink it."""
+    from .scale import SPACING_K, point_spacing
+
     p = np.asarray(points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 5:
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) <= SPACING_K:
         raise ValueError(f"need an (n >= 5, 3) cloud for the spacing, got {p.shape}")
-    d, _ = cKDTree(p).query(p, k=5, workers=-1)
-    return float(np.median(d[:, 4]))
+    return point_spacing(p, sample=None)
 
 
 def _k_label(k: float) -> str:

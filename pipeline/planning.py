@@ -34,7 +34,14 @@ from .curvature import neighbourhood_variation
 from .errors import ReconstructionError
 from .normalise import UnitCube
 from .patches import lattice_keys
-from .queries import Grid, Neighbours, gather_neighbours, near_surface_neighbours, refinement_sites
+from .queries import (
+    Grid,
+    Neighbours,
+    gather_neighbours,
+    near_surface_neighbours,
+    point_scales,
+    refinement_sites,
+)
 from .radius import RadiusSchedule, fit_schedule
 
 __all__ = ["CHUNK", "QueryChunk", "QueryPlan", "coarse_sigma", "plan_queries", "site_keys"]
@@ -81,11 +88,20 @@ def site_keys(
     return lattice_keys(w, seed)
 
 
+def _point_scale(pts: np.ndarray, tree: cKDTree, cfg: ReconstructConfig) -> np.ndarray | None:
+    """Per-point data scale (:func:`pipeline.queries.point_scales`), None when off."""
+    s = cfg.sampling
+    if not s.scale_k:
+        return None
+    return point_scales(pts, tree, k=s.scale_k, factor=s.scale_c, cap=s.scale_cap * cfg.r0)
+
+
 def _coarse_sigma(
     pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
-) -> tuple[np.ndarray, Neighbours, np.ndarray, dict[str, float]]:
+) -> tuple[np.ndarray, Neighbours, np.ndarray, np.ndarray, dict[str, float]]:
     """Near-surface coarse sites, their neighbour lists (gathered to the largest
-    radius) and their surface variation sigma."""
+    radius), their data scale and their surface variation sigma (over the same
+    scale as the selection: max(r0, data scale))."""
     s = cfg.sampling
     t = time.perf_counter()
     found = list(
@@ -98,6 +114,7 @@ def _coarse_sigma(
             gather_radius=cfg.r0 * cfg.radius.max_factor,
             k=s.gather_k,
             min_neighbours=s.min_neighbours,
+            point_scale=_point_scale(pts, tree, cfg),
         )
     )
     if not found:
@@ -107,11 +124,18 @@ def _coarse_sigma(
         )
     coarse = np.concatenate([f[0] for f in found])
     nb = Neighbours.concat([f[1] for f in found], sentinel=len(pts))
+    scale = np.concatenate([f[2] for f in found])
     del found
     t_select = time.perf_counter() - t
     t = time.perf_counter()
-    sigma = neighbourhood_variation(pts, nb, radius=cfg.r0)
-    return coarse, nb, sigma, {"select_gather": t_select, "curvature": time.perf_counter() - t}
+    sigma = neighbourhood_variation(pts, nb, radius=np.maximum(scale, cfg.r0))
+    return (
+        coarse,
+        nb,
+        scale,
+        sigma,
+        {"select_gather": t_select, "curvature": time.perf_counter() - t},
+    )
 
 
 def coarse_sigma(points: np.ndarray, config: ReconstructConfig) -> np.ndarray:
@@ -120,7 +144,7 @@ def coarse_sigma(points: np.ndarray, config: ReconstructConfig) -> np.ndarray:
     enough points."""
     grid = Grid.for_resolution(config.resolution)
     try:
-        return _coarse_sigma(points, cKDTree(points), grid, config)[2]
+        return _coarse_sigma(points, cKDTree(points), grid, config)[3]
     except ReconstructionError:
         return np.zeros(0)
 
@@ -135,10 +159,11 @@ def _schedule(sigma: np.ndarray, cfg: ReconstructConfig) -> RadiusSchedule:
 
 def _adaptive(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
-    coarse, nb, sigma, seconds = _coarse_sigma(pts, tree, grid, cfg)
+    coarse, nb, scale, sigma, seconds = _coarse_sigma(pts, tree, grid, cfg)
     t = time.perf_counter()
     sched = _schedule(sigma, cfg)
-    radius = r0 * sched.scale(sigma)
+    # the paper's r0 s(sigma), never below what the local data needs (issue 13)
+    radius = np.maximum(r0 * sched.scale(sigma), scale)
     duplicate = sigma > sched.p60
     thr = cfg.sampling.refine_threshold
     parents = np.flatnonzero(sigma > (np.inf if thr is None else thr))
@@ -167,6 +192,7 @@ def _adaptive(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
         "refinement_sites": int(len(children)),
         "sigma_percentiles": sched.as_dict(),
         "neighbour_lists_truncated": int(nb.truncated.sum()),
+        "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
     }
     return QueryPlan(chunks, stages, seconds, total=n_coarse + len(children))
 
@@ -174,15 +200,23 @@ def _adaptive(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
 def _baseline(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig) -> QueryPlan:
     r0, s = cfg.r0, cfg.sampling
     stages: dict[str, Any] = {"r0": r0}
+    point_scale = _point_scale(pts, tree, cfg)
 
     def chunks() -> Iterator[QueryChunk]:
         # streaming: ~10^6 fine lists at 256 are gathered as the network consumes them
         n = 0
-        for sites, nb in near_surface_neighbours(
-            pts, tree, grid, step=1, radius=r0, k=s.gather_k, min_neighbours=s.min_neighbours
+        for sites, nb, scale in near_surface_neighbours(
+            pts,
+            tree,
+            grid,
+            step=1,
+            radius=r0,
+            k=s.gather_k,
+            min_neighbours=s.min_neighbours,
+            point_scale=point_scale,
         ):
             n += len(sites)
-            yield sites, nb, np.full(len(sites), r0), np.zeros(len(sites), dtype=bool)
+            yield sites, nb, np.maximum(scale, r0), np.zeros(len(sites), dtype=bool)
         stages["fine_queries"] = n
 
     return QueryPlan(chunks, stages, {})

@@ -29,6 +29,7 @@ __all__ = [
     "Neighbours",
     "near_surface_sites",
     "near_surface_neighbours",
+    "point_scales",
     "gather_neighbours",
     "refinement_sites",
 ]
@@ -195,6 +196,33 @@ def _candidate_sites(points: np.ndarray, grid: Grid, *, step: int, radius: float
     return grid.flat(lat * step)
 
 
+def point_scales(
+    points: np.ndarray, tree: cKDTree, *, k: int, factor: float, cap: float, workers: int = -1
+) -> np.ndarray:
+    """The data's own scale at each point: ``factor`` x the distance to its
+    ``k``-th nearest neighbour, capped at ``cap`` (unit-cube units).
+
+    A patch whose radius is at least this around a point holds about ``k``
+    points whatever the local density, so the thin half of a scan (far range,
+    one strip instead of two, the far end of a single-view object) gets patches
+    as full as the dense half instead of being dropped (issue 13).
+    """
+    kk = int(min(k + 1, len(points)))
+    if kk < 2:
+        return np.zeros(len(points))
+    d, _ = tree.query(points, k=kk, workers=workers)
+    return np.minimum(factor * d[:, kk - 1], cap)
+
+
+def _bucket_rows(r: np.ndarray, base: float, ratio: float = 1.25) -> list[np.ndarray]:
+    """Rows grouped by radius in geometric steps of ``ratio`` above ``base``: one
+    fixed-radius tree query per group keeps dense sites' queries small."""
+    b = np.ceil(np.log(np.maximum(r / base, 1.0)) / np.log(ratio) - 1e-9).astype(np.int64)
+    order = np.argsort(b, kind="stable")
+    cuts = np.flatnonzero(np.diff(b[order])) + 1
+    return np.split(order, cuts)
+
+
 def near_surface_neighbours(
     points: np.ndarray,
     tree: cKDTree,
@@ -205,16 +233,18 @@ def near_surface_neighbours(
     gather_radius: float | None = None,
     k: int = 256,
     min_neighbours: int = 5,
+    point_scale: np.ndarray | None = None,
     chunk: int = _CHUNK,
     workers: int = -1,
-) -> Iterator[tuple[np.ndarray, Neighbours]]:
+) -> Iterator[tuple[np.ndarray, Neighbours, np.ndarray]]:
     """Near-surface sites of the ``step`` lattice with their neighbour lists, in chunks.
 
     A site is near the surface when more than ``min_neighbours`` points lie within
-    ``radius`` (LoSF drops queries with 5 or fewer). Selection and gathering are
-    one kNN search per chunk of candidate sites (block-hashed, see
-    :func:`_candidate_sites`): far candidates find nothing and cost little, so no
-    separate counting pass is needed.
+    its selection radius: ``radius`` (LoSF drops queries with 5 or fewer within
+    r0), or, with ``point_scale``, max(radius, scale of its nearest point), so
+    the band and the patches widen where the data is thin. Selection and
+    gathering are one kNN search per chunk of candidate sites (block-hashed, see
+    :func:`_candidate_sites`): far candidates find nothing and cost little.
 
     Parameters
     ----------
@@ -227,11 +257,14 @@ def near_surface_neighbours(
     radius : float
         Selection radius, unit-cube units.
     gather_radius : float, optional
-        Radius of the returned lists (>= ``radius``; default ``radius``).
+        Radius of the returned lists (>= ``radius``; default ``radius``); with
+        ``point_scale`` it grows with each site's selection radius.
     k : int
         Gather cap per site.
     min_neighbours : int
-        Keep sites with at least ``min_neighbours + 1`` points within ``radius``.
+        Keep sites with at least ``min_neighbours + 1`` points within their radius.
+    point_scale : (p,) float, optional
+        :func:`point_scales` of the points.
     chunk : int
         Candidate sites per tree query (bounds memory).
 
@@ -240,7 +273,10 @@ def near_surface_neighbours(
     sites : (s,) int64
         Flat ids, increasing within and across chunks.
     neighbours : Neighbours
-        Their sorted lists within ``gather_radius``.
+        Their sorted lists within the gather radius.
+    scale : (s,) float64
+        The data scale at each site (its nearest point's ``point_scale``; 0
+        without one): patch radii are at least this.
     """
     if step not in (1, 2):
         raise ValueError(f"step must be 1 (fine) or 2 (coarse), got {step}")
@@ -251,23 +287,65 @@ def near_surface_neighbours(
         raise ValueError(f"gather_radius {gather_radius} must be >= radius {radius}")
     if len(points) <= min_neighbours:
         return
-    cand = np.sort(_candidate_sites(points, grid, step=step, radius=radius))
+    factor = gather_radius / radius
+    if point_scale is None:
+        cand = _candidate_sites(points, grid, step=step, radius=radius)
+        r_max = radius
+    else:  # candidates per scale group: a thin region's wide band costs only there
+        scale = np.asarray(point_scale, dtype=np.float64)
+        sel = np.maximum(scale, radius)
+        r_max = float(sel.max())
+        cand = np.unique(
+            np.concatenate(
+                [
+                    _candidate_sites(points[g], grid, step=step, radius=float(sel[g].max()))
+                    for g in _bucket_rows(sel, radius, ratio=2.0)
+                ]
+            )
+        )
+    cand = np.sort(cand)
     k = max(int(k), min_neighbours + 1)
     for start in range(0, len(cand), chunk):
         sites = cand[start : start + chunk]
-        # cheap 1-NN pre-filter: a site with no point within radius cannot qualify,
-        # and the full gather is costly only on the sites that remain
-        d1, _ = tree.query(
-            grid.xyz(sites), k=1, distance_upper_bound=radius * (1 + 1e-6), workers=workers
+        # cheap 1-NN pre-filter: a site with no point within its radius cannot
+        # qualify, and the full gather is costly only on the sites that remain
+        d1, i1 = tree.query(
+            grid.xyz(sites), k=1, distance_upper_bound=r_max * (1 + 1e-6), workers=workers
         )
-        sites = sites[np.isfinite(d1)]
+        found = np.isfinite(d1)
+        sites, d1, i1 = sites[found], d1[found], i1[found]
+        if point_scale is None:
+            site_scale = np.zeros(len(sites))
+        else:
+            site_scale = scale[i1]
+            near = d1 <= np.maximum(site_scale, radius) * (1 + 1e-6)
+            sites, site_scale = sites[near], site_scale[near]
         if len(sites) == 0:
             continue
-        nb = gather_neighbours(tree, grid.xyz(sites), radius=gather_radius, k=k, workers=workers)
-        keep = nb.count_within(radius) > min_neighbours
+        sel_r = np.maximum(site_scale, radius)
+        xyz = grid.xyz(sites)
+        if point_scale is None or np.all(sel_r == radius):
+            nb = gather_neighbours(tree, xyz, radius=gather_radius, k=k, workers=workers)
+        else:
+            parts, rows = [], []
+            for g in _bucket_rows(sel_r, radius):
+                r_g = float(sel_r[g].max()) * factor
+                parts.append(gather_neighbours(tree, xyz[g], radius=r_g, k=k, workers=workers))
+                rows.append(g)
+            nb = Neighbours.concat(parts, sentinel=len(points)).take(
+                np.argsort(np.concatenate(rows))
+            )
+            # every list reaches exactly its own site's gather radius
+            beyond = nb.dist > (sel_r * factor)[:, None] * (1 + 1e-6)
+            nb = Neighbours(
+                np.where(beyond, len(points), nb.index).astype(np.int32),
+                np.where(beyond, np.inf, nb.dist).astype(np.float32),
+                nb.truncated,
+            )
+        keep = nb.count_within(sel_r) > min_neighbours
         if keep.any():
             nb = nb.take(keep)
-            yield sites[keep], nb.trim()
+            yield sites[keep], nb.trim(), site_scale[keep]
 
 
 def near_surface_sites(
@@ -286,7 +364,7 @@ def near_surface_sites(
     """
     parts = [
         s
-        for s, _ in near_surface_neighbours(
+        for s, _, _ in near_surface_neighbours(
             points,
             tree,
             grid,

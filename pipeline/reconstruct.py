@@ -42,7 +42,8 @@ from .patches import build_patches
 from .planning import QueryPlan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
-from .selfcheck import SelfCheck, point_spacing, self_check
+from .scale import DataScale, estimate_scale
+from .selfcheck import SelfCheck, self_check
 
 __all__ = [
     "ProgressCallback",
@@ -297,6 +298,15 @@ def _mesh_on_grid(
     return _GridRun(cfg, grid, plan, ext, len(ev.sites), n_filled, timings, check)
 
 
+def _choose_grid(cfg: ReconstructConfig, data: DataScale) -> tuple[ReconstructConfig, dict]:
+    """The run's config with a concrete resolution: the given one, or with
+    "auto" the grid the data supports (:mod:`pipeline.scale`), and why."""
+    if not cfg.auto_resolution:
+        return cfg, {"resolution": cfg.resolution, "reason": "given"}
+    res, why = data.resolution(cfg.sampling.max_resolution)
+    return cfg.replace(resolution=res), {"resolution": res, "reason": why}
+
+
 #: The coarsest grid a failed check falls back to.
 MIN_RETRY_RESOLUTION = 64
 
@@ -389,15 +399,17 @@ def reconstruct(
 
     t = time.perf_counter()
     norm = _normalise(pc, cfg, unit)
-    spacing = point_spacing(norm.points)  # the scan's own scale, unit-cube units
+    data = estimate_scale(norm.points)  # the scan's own spacing and noise, unit-cube units
+    run_cfg, grid_choice = _choose_grid(cfg, data)
     timings["normalise"] = time.perf_counter() - t
     t = time.perf_counter()
     predictor = _load_predictor(cfg.runtime.weights, cfg.runtime.device)
     load_seconds = time.perf_counter() - t  # cached after the first call
-    run = _mesh_on_grid(cfg, norm, pc, predictor, prog, spacing)
+    spacing = data.spacing
+    run = _mesh_on_grid(run_cfg, norm, pc, predictor, prog, spacing)
     run.plan.seconds["load_model"] = load_seconds
     attempts = [run]
-    retry = _coarser(cfg) if not run.check.ok and cfg.extract.retry_coarser else None
+    retry = _coarser(run_cfg) if not run.check.ok and cfg.extract.retry_coarser else None
     if retry is not None:  # a failed check: the same points on a grid half as fine
         try:
             again = _mesh_on_grid(retry, norm, pc, predictor, prog, spacing)
@@ -432,6 +444,13 @@ def reconstruct(
         extract=run.ext,
         check=_check_in_input_units(run.check, norm.unit),
         attempts=[a.summary(norm.unit) for a in attempts] if len(attempts) > 1 else None,
+        grid_choice={
+            **grid_choice,
+            "resolution_used": run.config.resolution,
+            "voxel": run.grid.h / norm.unit.scale,  # in the scan's units
+            "spacing": data.spacing / norm.unit.scale,
+            "noise": data.noise / norm.unit.scale,
+        },
     )
     if gt_frame is not None:
         from .metrics import gt_metrics

@@ -36,13 +36,15 @@ def build_report(
     model: dict[str, Any],
     extract: Any,
     check: SelfCheck,
+    grid_choice: dict[str, Any],
     attempts: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """JSON-ready ``source``, ``format``, ``timings`` (s, 4 decimals), ``counts``,
     ``options`` (the flat config), ``model`` and ``stages`` (planning details,
     outlier step, grid, frame, extractor timings and info), ``self_check``
     (:mod:`pipeline.selfcheck`: coverage, precision, status ok/degraded with the
-    reasons) and, when the check failed and a coarser grid was tried,
+    reasons), ``grid`` (the resolution asked for and used, the voxel in the
+    scan's units, the data's spacing and noise, and why) and, when the check failed and a coarser grid was tried,
     ``attempts`` (one summary per grid, the kept one named by ``resolution``)."""
     out = {
         "source": pc.source,
@@ -72,8 +74,8 @@ def build_report(
             }
         ),
         "self_check": jsonable(check.as_dict()),
+        "grid": jsonable(grid_choice),
     }
     if attempts is not None:
         out["attempts"] = jsonable(attempts)
-        out["stages"]["resolution_used"] = int(grid.n + 1)
     return out

@@ -28,7 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["MIN_COVERAGE", "MIN_PRECISION", "SelfCheck", "point_spacing", "self_check"]
+from .scale import point_spacing
+
+__all__ = ["MIN_COVERAGE", "MIN_PRECISION", "SelfCheck", "self_check"]
 
 #: Below this coverage a mesh is degraded (EVAL: a failure includes coverage < 0.9).
 MIN_COVERAGE = 0.9
@@ -69,18 +71,6 @@ class SelfCheck:
         }
 
 
-def point_spacing(points: np.ndarray, *, k: int = 4, sample: int = 20_000, seed: int = 0) -> float:
-    """Median distance from a point to its ``k``-th nearest neighbour (a sample
-    of ``sample`` points is enough for a median); 0 for fewer than k + 1 points."""
-    pts = np.asarray(points, dtype=np.float64)
-    if len(pts) <= k:
-        return 0.0
-    rng = np.random.default_rng(seed)
-    q = pts if len(pts) <= sample else pts[rng.choice(len(pts), sample, replace=False)]
-    d, _ = cKDTree(pts).query(q, k=k + 1, workers=-1)
-    return float(np.median(d[:, k]))
-
-
 def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """A third of the area of each face around a vertex (sums to the mesh area)."""
     tri = vertices[faces]
@@ -110,7 +100,7 @@ def self_check(
     voxel : float
         The grid spacing the mesh was extracted on (same units as the points).
     spacing : float, optional
-        The scan's spacing if already known (:func:`point_spacing`).
+        The scan's spacing if already known (:func:`pipeline.scale.point_spacing`).
     """
     pts = np.asarray(points, dtype=np.float64)
     v = np.asarray(vertices, dtype=np.float64)

@@ -23,8 +23,11 @@ def test_defaults_and_derived_values():
     assert cfg.mode is Mode.ADAPTIVE and cfg.resolution == 256
     assert cfg.r0 == pytest.approx(0.018)
     assert cfg.replace(resolution=128).r0 == pytest.approx(0.036)
-    assert cfg.max_patch_radius == pytest.approx(0.018 * 1.35)
-    assert cfg.replace(mode="baseline").max_patch_radius == pytest.approx(0.018)
+    # the data-scaled radius may reach scale_cap x r0; without it r0 s_max (adaptive), r0
+    assert cfg.max_patch_radius == pytest.approx(0.018 * 3.0)
+    paper = cfg.replace(scale_k=0)
+    assert paper.max_patch_radius == pytest.approx(0.018 * 1.35)
+    assert paper.replace(mode="baseline").max_patch_radius == pytest.approx(0.018)
 
 
 def test_flat_round_trip_and_frozen():
@@ -102,5 +105,6 @@ def test_cli_flags_come_from_the_config():
     assert cfg.sampling.refine_threshold is None
     assert cfg.radius.sigma_percentiles == (0.0, 0.01, 0.02, 0.03)
     for name in OPTIONS:  # every option has a flag
-        flag = "--no-cut" if name == "cut" else "--" + name.replace("_", "-")
+        dashed = name.replace("_", "-")  # booleans are on by default: a --no- flag
+        flag = f"--no-{dashed}" if isinstance(OPTIONS[name].default, bool) else f"--{dashed}"
         assert flag in p.format_help(), flag

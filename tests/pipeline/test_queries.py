@@ -70,10 +70,10 @@ def test_gather_radius_extends_the_lists_not_the_selection():
     a = list(near_surface_neighbours(pts, tree, grid, step=2, radius=0.05))
     b = list(near_surface_neighbours(pts, tree, grid, step=2, radius=0.05, gather_radius=0.08))
     np.testing.assert_array_equal(
-        np.concatenate([s for s, _ in a]), np.concatenate([s for s, _ in b])
+        np.concatenate([s for s, _, _ in a]), np.concatenate([s for s, _, _ in b])
     )
-    assert sum(np.isfinite(n.dist).sum() for _, n in b) > sum(
-        np.isfinite(n.dist).sum() for _, n in a
+    assert sum(np.isfinite(n.dist).sum() for _, n, _ in b) > sum(
+        np.isfinite(n.dist).sum() for _, n, _ in a
     )
 
 

@@ -9,7 +9,8 @@ import trimesh
 import pipeline.reconstruct as R
 from pipeline.config import ReconstructConfig
 from pipeline.io import PointCloud
-from pipeline.selfcheck import MIN_COVERAGE, point_spacing, self_check
+from pipeline.scale import point_spacing
+from pipeline.selfcheck import MIN_COVERAGE, self_check
 
 
 def _plane(n: int = 40, size: float = 1.0) -> trimesh.Trimesh:

@@ -1,0 +1,103 @@
+"""The data's own scale: point spacing, noise, and the grid they support.
+
+A fixed 256 grid is finer than a 10k-point cloud or LiDAR-grade noise
+supports: the patches then hold a handful of points, the learned field is
+rough at the voxel scale, the double cover tears and the cut fails (issue 14:
+every catastrophic case at 256 held at 128). With ``resolution = "auto"`` the
+grid follows the data instead: the voxel is at least ``spacing / SPACING_RATIO``
+(about the 256 grid on a 50k-point unit-cube scan) and at least
+``NOISE_RATIO`` x the noise, between :data:`MIN_AUTO_RESOLUTION` and the
+configured maximum. The chosen grid and the reason go into the report.
+
+All lengths here are in unit-cube units (:mod:`pipeline.normalise`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["DataScale", "estimate_scale", "point_spacing", "MIN_AUTO_RESOLUTION", "SPACING_K"]
+
+#: Points per voxel edge: h >= spacing / SPACING_RATIO. The dev suite's clean
+#: 50k-point clouds have spacing 1.2-2.6 h at 256, its 10k-point ones 2.8-5.9 h.
+SPACING_RATIO = 2.0
+#: h >= NOISE_RATIO x the noise: a voxel finer than the noise resolves the noise.
+NOISE_RATIO = 2.5
+#: The coarsest grid "auto" picks (finer detail than this is always there).
+MIN_AUTO_RESOLUTION = 96
+#: The spacing is the median distance to the SPACING_K-th nearest point: the 4th,
+#: not the 1st, so near-duplicate pairs (overlapping strips, multiple returns)
+#: do not shrink it. Every spacing in the project (self-check, scan metrics,
+#: the auto grid) is this one.
+SPACING_K = 4
+#: Neighbours of the local plane fits that estimate the noise.
+NOISE_K = 16
+#: Percentile of the plane-fit residuals taken as the noise.
+NOISE_PERCENTILE = 30
+
+
+@dataclass(frozen=True)
+class DataScale:
+    """Spacing (median distance to the 4th nearest point) and noise (median
+    deviation from the local plane of the 16 nearest) of a unit-cube cloud."""
+
+    spacing: float
+    noise: float
+
+    def resolution(self, maximum: int) -> tuple[int, str]:
+        """The grid this data supports, at most ``maximum``, and why."""
+        h_spacing = self.spacing / SPACING_RATIO
+        h_noise = NOISE_RATIO * self.noise
+        h = max(h_spacing, h_noise)
+        # resolution R has R - 2 voxels over 1 + 2 margin, margin = 0.02 * 256 / R
+        # (pipeline.queries.Grid): R - 2 = (1 + 10.24 / R) / h, solved for R
+        r = 0.5 * ((2 + 1 / h) + np.sqrt((2 + 1 / h) ** 2 + 4 * 10.24 / h))
+        res = int(np.clip(2 * int(r // 2), MIN_AUTO_RESOLUTION, maximum))
+        which = "noise" if h_noise > h_spacing else "spacing"
+        if res == maximum:
+            why = f"the maximum ({maximum}): the data supports a voxel of {h:.4g}"
+        elif res == MIN_AUTO_RESOLUTION:
+            why = f"the minimum ({MIN_AUTO_RESOLUTION}): the {which} asks for a voxel of {h:.4g}"
+        else:
+            why = f"the {which}: voxel >= {h:.4g} (spacing {self.spacing:.4g}, noise {self.noise:.4g})"
+        return res, why
+
+    def as_dict(self) -> dict[str, float]:
+        return {"spacing": self.spacing, "noise": self.noise}
+
+
+def point_spacing(points: np.ndarray, *, sample: int | None = 20_000, seed: int = 0) -> float:
+    """Median distance from a point to its :data:`SPACING_K`-th nearest
+    neighbour, over a sample of ``sample`` points (None: all of them); 0 for
+    too few points."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) <= SPACING_K:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    q = pts if sample is None or len(pts) <= sample else pts[rng.choice(len(pts), sample, False)]
+    d, _ = cKDTree(pts).query(q, k=SPACING_K + 1, workers=-1)
+    return float(np.median(d[:, SPACING_K]))
+
+
+def estimate_scale(points: np.ndarray, *, sample: int = 20_000, seed: int = 0) -> DataScale:
+    """:class:`DataScale` of a cloud from a sample of its points (medians need
+    few): one kNN query and a batch of 3x3 eigenvalue problems."""
+    pts = np.asarray(points, dtype=np.float64)
+    k = min(NOISE_K, len(pts) - 1)
+    if k < 4:
+        return DataScale(0.0, 0.0)
+    rng = np.random.default_rng(seed)
+    q = pts if len(pts) <= sample else pts[rng.choice(len(pts), sample, replace=False)]
+    d, idx = cKDTree(pts).query(q, k=k + 1, workers=-1)
+    spacing = float(np.median(d[:, SPACING_K]))
+    nb = pts[idx]  # (m, k + 1, 3), the point itself included
+    c = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("mki,mkj->mij", c, c) / (k + 1)
+    lam0 = np.linalg.eigvalsh(cov)[:, 0]
+    # the flatter part of the cloud: curvature adds to the plane-fit residual, noise
+    # is everywhere, so a low percentile sees the noise and little of the shape
+    noise = float(np.percentile(np.sqrt(np.maximum(lam0, 0.0)), NOISE_PERCENTILE))
+    return DataScale(spacing, noise)
