@@ -149,7 +149,9 @@ def job_options(settings: Settings, options: BaseModel) -> dict[str, Any]:
     flat.setdefault("mode", Mode(settings.default_mode).value)
     flat.setdefault("resolution", settings.default_resolution)
     try:
-        flat["resolution"] = check_resolution(flat["resolution"], maximum=settings.max_resolution)
+        flat["resolution"] = check_resolution(
+            flat["resolution"], maximum=settings.max_resolution, allow_auto=True
+        )
         ReconstructConfig.from_flat(flat)
     except ConfigError as exc:
         raise HTTPException(422, str(exc)) from None
