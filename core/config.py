@@ -49,6 +49,8 @@ class Settings(BaseSettings):
     # uploads and downloads
     max_upload_bytes: int = 2 * 1024**3
     spool_dir: Path | None = None  # temp files for uploads; None = the system temp dir
+    api_storage_connect_timeout_s: float = 2.0  # the API's storage calls (a hang -> 503)
+    api_storage_read_timeout_s: float = 10.0
     validate_full_bytes: int = 64 * 1024**2  # larger scans: header + sample at the edge
     validate_concurrency: int = 2  # validations at once per API process (bounds memory)
     upload_part_bytes: int = 16 * 1024**2

@@ -134,6 +134,12 @@ class Live:
         """True for exactly one caller: the one that enqueues the merge."""
         return bool(self.r.set(self._tiled(job_id)[2], "1", nx=True, ex=ttl))
 
+    # recovery: a marker that tells a Redis that lost its data from one that kept it
+    def mark_epoch(self) -> bool:
+        """True when this Redis had no epoch marker (fresh or emptied): the caller
+        must rebuild the live state (the reaper's list) from storage."""
+        return bool(self.r.set(f"{self.p}epoch", str(time.time()), nx=True))
+
     def ping(self) -> float:
         t = time.perf_counter()
         self.r.ping()

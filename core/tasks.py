@@ -38,6 +38,8 @@ def make_celery(settings: Settings | None = None, *, include: Sequence[str] = ()
         worker_max_tasks_per_child=50,
         worker_hijack_root_logger=False,
         broker_connection_retry_on_startup=True,
+        broker_connection_timeout=2,  # a send while Redis is down fails within seconds
+        task_publish_retry_policy={"max_retries": 2, "interval_start": 0, "interval_step": 0.5},
         broker_transport_options={
             "visibility_timeout": settings.visibility_timeout_s,
             "global_keyprefix": settings.redis_prefix + "celery:",

@@ -72,8 +72,23 @@ class KeyRegistry:
         return key
 
     def revoke(self, digest_prefix: str) -> int:
+        """Remove the one stored key whose digest starts with ``digest_prefix``.
+
+        ValueError (nothing removed) for a selector under :data:`MIN_SELECTOR`
+        hex digits, one that is not hex, or one that matches no key or several."""
+        sel = digest_prefix.strip().lower()
+        if len(sel) < MIN_SELECTOR or any(c not in "0123456789abcdef" for c in sel):
+            raise ValueError(
+                f"give at least {MIN_SELECTOR} hex digits of the key's digest (see 'list'), "
+                f"got {digest_prefix!r}"
+            )
         reg = self._load()
-        gone = [d for d in reg if d.startswith(digest_prefix)]
+        gone = [d for d in reg if d.startswith(sel)]
+        if len(gone) != 1:
+            raise ValueError(
+                f"{sel!r} matches {len(gone)} keys"
+                + (f" ({', '.join(d[:12] for d in gone)}): give more digits" if gone else "")
+            )
         for d in gone:
             del reg[d]
         self.storage.put_bytes(REGISTRY_KEY, json.dumps(reg, indent=1).encode())
@@ -82,6 +97,10 @@ class KeyRegistry:
 
     def entries(self) -> dict[str, dict]:
         return self._load()
+
+
+#: Hex digits a revoke selector needs at least (an empty one would match every key).
+MIN_SELECTOR = 8
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,7 +131,11 @@ def main(argv: list[str] | None = None) -> int:
         for digest, v in reg.entries().items():
             print(f"{digest[:12]}  {v['tenant']}  {v.get('label') or ''}  {v['created_at']}")
     elif args.cmd == "revoke":
-        print(f"revoked {reg.revoke(args.prefix)} key(s)")
+        try:
+            print(f"revoked {reg.revoke(args.prefix)} key")
+        except ValueError as exc:
+            print(f"refused: {exc}", file=sys.stderr)
+            return 2
     return 0
 
 

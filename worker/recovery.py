@@ -52,6 +52,40 @@ def recover_orphans(store: JobStore, live, send) -> list[str]:
     return requeued
 
 
+def recover_from_storage(store: JobStore, live, send) -> list[str]:
+    """Storage is the truth: after Redis lost its data (or at a worker's first pass),
+    every queued or running job in storage that no live worker holds is queued again
+    (a running one through the requeue transition) and tracked for the reaper.
+    A message that survived as well is harmless: the second delivery is skipped."""
+    requeued = []
+    for tenant_dir in store.storage.list_dirs("jobs/"):
+        tenant = tenant_dir.rstrip("/")
+        try:
+            ids = list(store.iter_ids(tenant))
+        except ValueError:
+            continue  # not a tenant folder
+        for job_id in ids:
+            rec = store.get(tenant, job_id)
+            if rec is None or rec.state in TERMINAL or live.run_owner(job_id) is not None:
+                continue
+
+            def change(r: JobRecord, job_id=job_id):
+                if r.state in TERMINAL or live.run_owner(job_id) is not None:
+                    return False
+                if allowed(r.state, Event.REQUEUE):
+                    apply(r, Event.REQUEUE, stage="requeued after the live state was lost")
+                return r
+
+            rec = store.update(tenant, job_id, change)
+            if rec is None or rec.state in TERMINAL:
+                continue
+            live.track_active(job_id, tenant)
+            send(tenant, job_id)
+            requeued.append(job_id)
+            log.warning("recovered job %s (tenant %s) from storage", job_id, tenant)
+    return requeued
+
+
 class Reaper(threading.Thread):
     """Runs :func:`recover_orphans` every ``interval`` s in the worker's main process."""
 
@@ -64,6 +98,8 @@ class Reaper(threading.Thread):
         while True:
             try:
                 store, live = self.make_resources()
+                if live.mark_epoch():  # Redis is new or came back empty
+                    recover_from_storage(store, live, self.send)
                 recover_orphans(store, live, self.send)
             except Exception:
                 log.warning("orphan recovery pass failed", exc_info=True)

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import redis
 
 from core.jobs import TERMINAL, JobRecord, JobState, JobStore, parse_time
 from core.lifecycle import Event, TransitionRefused, apply
@@ -124,9 +125,13 @@ class _Progress:
             raise LeaseLost(self.rec.id)
         if now - self.last_live >= 0.2 or stage != self.stage:
             self.last_live = now
-            if self.live.cancel_requested(self.rec.id):
+            try:
+                cancelled = self.live.cancel_requested(self.rec.id)
+                self.live.set_progress(self.rec.id, stage, float(fraction))
+            except redis.RedisError:  # Redis down: keep computing, the record stays the truth
+                cancelled = False
+            if cancelled:
                 raise JobCancelled(self.rec.id)
-            self.live.set_progress(self.rec.id, stage, float(fraction))
         if stage != self.stage or now - self.last_write >= self.interval:
             self.stage = stage
             self.last_write = now
@@ -138,7 +143,11 @@ class _Progress:
                 r.stage, r.progress = stage, pct
                 return r
 
-            if self.store.update(self.rec.tenant, self.rec.id, change) is None:
+            try:
+                gone = self.store.update(self.rec.tenant, self.rec.id, change) is None
+            except (redis.RedisError, TimeoutError):
+                gone = False  # no lock without Redis: skip this progress write
+            if gone:
                 raise JobCancelled(self.rec.id)  # deleted meanwhile
 
 

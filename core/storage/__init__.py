@@ -18,8 +18,10 @@ __all__ = [
 ]
 
 
-def make_storage(settings) -> Storage:
-    """The backend ``settings.storage_backend`` names, configured from ``settings``."""
+def make_storage(settings, *, api: bool = False) -> Storage:
+    """The backend ``settings.storage_backend`` names, configured from ``settings``;
+    ``api=True``: the API's short timeouts (``GEOLA_API_STORAGE_*``), so a hung
+    storage answers 503 in seconds instead of holding requests for minutes."""
     if settings.storage_backend == "local":
         return LocalStorage(settings.storage_dir)
     return S3Storage(
@@ -31,4 +33,13 @@ def make_storage(settings) -> Storage:
         region=settings.s3_region,
         part_bytes=settings.upload_part_bytes,
         create_bucket=settings.s3_create_bucket,
+        **(
+            dict(
+                connect_timeout=settings.api_storage_connect_timeout_s,
+                read_timeout=settings.api_storage_read_timeout_s,
+                max_attempts=2,
+            )
+            if api
+            else {}
+        ),
     )

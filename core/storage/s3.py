@@ -73,6 +73,9 @@ class S3Storage(Storage):
         region: str = "us-east-1",
         part_bytes: int = 16 * 1024**2,
         create_bucket: bool = False,
+        connect_timeout: float = 5.0,
+        read_timeout: float = 60.0,
+        max_attempts: int = 3,
     ) -> None:
         import boto3
         from boto3.s3.transfer import TransferConfig
@@ -81,9 +84,9 @@ class S3Storage(Storage):
         cfg = Config(
             signature_version="s3v4",
             s3={"addressing_style": "path"},
-            retries={"max_attempts": 3, "mode": "standard"},
-            connect_timeout=5,
-            read_timeout=60,
+            retries={"max_attempts": max_attempts, "mode": "standard"},
+            connect_timeout=connect_timeout,
+            read_timeout=read_timeout,
         )
         common = dict(
             aws_access_key_id=access_key,

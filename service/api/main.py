@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from contextlib import asynccontextmanager
-from typing import Any
 
-from fastapi import FastAPI, Request
-from fastapi.encoders import jsonable_encoder
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI
 
 from core.config import Settings, get_settings
 from core.jobs import JobStore
@@ -21,11 +16,12 @@ from ..dashboard import mount as mount_dashboard
 from ..keys import KeyRegistry
 from ..metrics import install as install_metrics
 from .deps import Services
+from .errors import install as install_errors
 from .routes import downloads, health, jobs, uploads
 
 
 def make_services(settings: Settings) -> Services:
-    storage = make_storage(settings)
+    storage = make_storage(settings, api=True)
     live = Live.from_settings(settings)
     return Services(
         settings=settings,
@@ -51,7 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Upload LiDAR scans, poll reconstruction jobs, download meshes.",
         lifespan=lifespan,
     )
-    app.add_exception_handler(RequestValidationError, _invalid_request)
+    install_errors(app)  # one error body {"error", "detail"}; Redis down -> 503 (errors.py)
     app.include_router(jobs.router)
     app.include_router(uploads.router)
     app.include_router(downloads.router)
@@ -59,25 +55,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     mount_dashboard(app)  # GET / and its static files (service/dashboard/)
     install_metrics(app)  # GET /metrics, request timings (service/metrics.py)
     return app
-
-
-def _finite(value: Any) -> Any:
-    """JSON cannot hold NaN or infinities: name them (they reach here as refused inputs)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
-async def _invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-    """FastAPI's 422, but with a refused NaN or Infinity (Python's JSON reads those
-    literals) in the body spelt out instead of failing the response with a 500."""
-    return JSONResponse(
-        status_code=422, content={"detail": _finite(jsonable_encoder(exc.errors()))}
-    )
 
 
 app = create_app()

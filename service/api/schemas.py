@@ -111,6 +111,17 @@ class UploadCreated(BaseModel):
 
 
 class DownloadRequest(BaseModel):
+    """Job ids or a tag (at least one of them)."""
+
+    model_config = {
+        "json_schema_extra": {
+            "anyOf": [
+                {"required": ["ids"], "properties": {"ids": {"minItems": 1}}},
+                {"required": ["tag"], "properties": {"tag": {"type": "string", "minLength": 1}}},
+            ]
+        }
+    }
+
     ids: list[str] = Field(
         default_factory=list, description="job ids (all must be yours and succeeded or degraded)"
     )

@@ -12,6 +12,7 @@ from core.jobs import HAS_OUTPUTS, JobRecord
 from core.storage import Storage
 
 from ..deps import ServicesDep, TenantDep
+from ..errors import responses
 from ..schemas import DownloadRequest
 
 router = APIRouter(prefix="/v1/downloads", tags=["downloads"])
@@ -27,7 +28,10 @@ def _lazy(storage: Storage, key: str) -> Iterator[bytes]:
     "",
     summary="Stream one zip holding each job's meshes and report",
     response_class=StreamingResponse,
-    responses={200: {"content": {"application/zip": {}}}},
+    responses={
+        200: {"content": {"application/zip": {}}, "description": "the zip"},
+        **responses(404, 409),
+    },
 )
 def bulk_download(
     body: DownloadRequest, services: ServicesDep, tenant: TenantDep

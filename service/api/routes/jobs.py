@@ -11,11 +11,12 @@ from fastapi.responses import JSONResponse, RedirectResponse, Response, Streamin
 
 from core import lifecycle
 from core.jobs import InputFile, JobRecord, JobState, content_type, new_job_id
-from core.lifecycle import Event, TransitionRefused
+from core.lifecycle import TransitionRefused
 
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
 from ...validation import InvalidUpload, ValidationBusy, validate_mesh, validate_upload
 from ..deps import Services, ServicesDep, TenantDep
+from ..errors import RETRY_AFTER_S, responses
 from ..options import MeshFormat, form_schema, from_form, job_options
 from ..schemas import JobList, JobPublic
 from .common import get_record, new_record, require_succeeded, safe_filename
@@ -66,16 +67,14 @@ def public(services: Services, rec: JobRecord) -> JobPublic:
     response_model=JobPublic,
     openapi_extra=_FORM_SCHEMA,
     summary="Upload a scan and queue a reconstruction job",
-    responses={
-        413: {"description": "upload too large"},
-        422: {"description": "bad file or options"},
-    },
+    responses=responses(413),
 )
 async def create_job(request: Request, services: ServicesDep, tenant: TenantDep) -> JSONResponse:
     """The body is parsed as it streams in (never held whole in memory), spooled to a temp
     file, parsed with the pipeline's reader, stored, and only then queued."""
     s = services.settings
     t0 = time.perf_counter()
+    await run_in_threadpool(services.live.ping)  # Redis down: 503 before reading the body
     declared = request.headers.get("content-length")
     if declared and declared.isdigit() and int(declared) > s.max_upload_bytes:
         raise HTTPException(
@@ -144,17 +143,23 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
 
 
 def _save_and_enqueue(services: Services, rec: JobRecord) -> None:
-    """Record first (the truth), then queue; a broker failure fails the job visibly (503)."""
+    """Record first (the truth), then queue; when the broker refuses, the record and
+    the input are removed again (no job is created) and the client gets 503."""
     services.store.save(rec)
     try:
         services.enqueue(rec.tenant, rec.id)
     except Exception as exc:
-        lifecycle.apply(rec, Event.FAIL, error=f"could not queue the job: {exc}")
-        services.store.save(rec)
-        raise HTTPException(503, f"the job queue is unavailable ({exc}); retry later") from exc
+        services.storage.delete_prefix(rec.prefix)
+        raise HTTPException(
+            503,
+            f"the job queue is unavailable ({type(exc).__name__}); nothing was kept, retry later",
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        ) from exc
 
 
-@router.get("", response_model=JobList, summary="List your jobs, newest first")
+@router.get(
+    "", response_model=JobList, summary="List your jobs, newest first", responses=responses()
+)
 def list_jobs(
     services: ServicesDep,
     tenant: TenantDep,
@@ -170,7 +175,12 @@ def list_jobs(
     return JobList(items=[public(services, r) for r in recs], next_cursor=nxt)
 
 
-@router.get("/{job_id}", response_model=JobPublic, summary="Job status, timings, counts, metrics")
+@router.get(
+    "/{job_id}",
+    response_model=JobPublic,
+    summary="Job status, timings, counts, metrics",
+    responses=responses(404),
+)
 def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     return public(services, get_record(services, tenant, job_id))
 
@@ -180,8 +190,9 @@ def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     summary="Download the mesh (streamed, or a redirect to a presigned URL)",
     response_class=Response,
     responses={
-        200: {"content": {"application/octet-stream": {}}},
+        200: {"content": {"application/octet-stream": {}}, "description": "the mesh"},
         307: {"description": "presigned URL"},
+        **responses(404, 409),
     },
 )
 def get_mesh(
@@ -225,8 +236,9 @@ def _serve(services: Services, art, filename: str, redirect: bool | None) -> Res
     summary="Download any stored output by name (e.g. a tiled job's tile_meshes/*.ply)",
     response_class=Response,
     responses={
-        200: {"content": {"application/octet-stream": {}}},
+        200: {"content": {"application/octet-stream": {}}, "description": "the output"},
         307: {"description": "presigned URL"},
+        **responses(404, 409),
     },
 )
 def get_artifact(
@@ -248,7 +260,16 @@ def get_artifact(
 
 
 @router.get(
-    "/{job_id}/report", summary="The JSON report (timings, counts, options, model, quality)"
+    "/{job_id}/report",
+    summary="The JSON report (timings, counts, options, model, quality, self_check)",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"application/json": {"schema": {"type": "object"}}},
+            "description": "the report",
+        },
+        **responses(404, 409),
+    },
 )
 def get_report(job_id: str, services: ServicesDep, tenant: TenantDep) -> Response:
     rec = get_record(services, tenant, job_id)
@@ -264,6 +285,7 @@ def get_report(job_id: str, services: ServicesDep, tenant: TenantDep) -> Respons
     response_model=JobPublic,
     status_code=202,
     summary="Cancel a queued or running job",
+    responses=responses(404, 409),
 )
 def cancel_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     get_record(services, tenant, job_id)
@@ -277,7 +299,13 @@ def cancel_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPubl
     return public(services, rec)
 
 
-@router.delete("/{job_id}", status_code=204, summary="Delete a job and all its objects")
+@router.delete(
+    "/{job_id}",
+    status_code=204,
+    summary="Delete a job and all its objects",
+    response_class=Response,
+    responses=responses(404),
+)
 def delete_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> Response:
     get_record(services, tenant, job_id)
     services.live.request_cancel(job_id)  # a running job stops at its next progress call
@@ -291,7 +319,8 @@ def delete_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> Respons
     "/{job_id}/retry",
     response_model=JobPublic,
     status_code=202,
-    summary="Queue a failed or cancelled job again",
+    summary="Queue a failed, degraded or cancelled job again",
+    responses=responses(404, 409),
 )
 def retry_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     get_record(services, tenant, job_id)

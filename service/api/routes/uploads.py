@@ -17,8 +17,9 @@ from core.storage import NotFound
 
 from ...validation import InvalidUpload, ValidationBusy, validate_upload
 from ..deps import Services, ServicesDep, TenantDep
+from ..errors import responses
 from ..options import job_options
-from ..schemas import UploadCreate, UploadCreated, UploadPart
+from ..schemas import JobPublic, UploadCreate, UploadCreated, UploadPart
 from .common import new_record, safe_filename
 from .jobs import public
 
@@ -32,7 +33,11 @@ def _upload_key(tenant: str, upload_id: str) -> str:
 
 
 @router.post(
-    "", status_code=201, response_model=UploadCreated, summary="Start a presigned multipart upload"
+    "",
+    status_code=201,
+    response_model=UploadCreated,
+    summary="Start a presigned multipart upload",
+    responses=responses(413, 501),
 )
 def create_upload(body: UploadCreate, services: ServicesDep, tenant: TenantDep) -> UploadCreated:
     """Returns one presigned PUT URL per part; PUT each part's bytes there, then call complete_url.
@@ -80,7 +85,11 @@ def create_upload(body: UploadCreate, services: ServicesDep, tenant: TenantDep) 
     "/{upload_id}/complete",
     status_code=202,
     summary="Finish a presigned upload: validate the scan and queue its job (idempotent)",
-    responses={200: {"description": "already completed: the same job"}, 413: {}, 422: {}},
+    response_model=JobPublic,
+    responses={
+        200: {"model": JobPublic, "description": "already completed: the same job"},
+        **responses(404, 410, 413),
+    },
 )
 async def complete_upload(upload_id: str, services: ServicesDep, tenant: TenantDep) -> JSONResponse:
     if not valid_job_id(upload_id):

@@ -38,7 +38,8 @@ def test_openapi(api_url):
 
 
 def test_broker_down(tmp_path, service_env, api_keys):
-    """Redis unreachable: /readyz says so (503) and an upload fails visibly (503, record failed)."""
+    """Redis unreachable: /readyz says so (503, within 2 s) and an upload is refused with
+    503 + Retry-After before anything is stored (no record, no input)."""
     from service.stack import free_port, start_api, stop
     from tests.paths import SCANS
 
@@ -51,7 +52,9 @@ def test_broker_down(tmp_path, service_env, api_keys):
     proc = start_api(env, port=port)
     try:
         url = f"http://127.0.0.1:{port}"
+        t0 = time.monotonic()
         r = httpx.get(url + "/readyz", timeout=30)
+        assert time.monotonic() - t0 < 2.0
         assert r.status_code == 503 and not r.json()["broker"]["ok"] and r.json()["storage"]["ok"]
         scan = SCANS / "laspy_simple.las"
         r = httpx.post(
@@ -60,8 +63,8 @@ def test_broker_down(tmp_path, service_env, api_keys):
             files={"file": (scan.name, scan.read_bytes())},
             timeout=60,
         )
-        assert r.status_code == 503 and "queue" in r.json()["detail"]
-        records = list((tmp_path / "store" / "jobs" / "alpha").glob("*/job.json"))
-        assert len(records) == 1 and '"state": "failed"' in records[0].read_text()
+        assert r.status_code == 503 and "queue" in r.json()["detail"], r.text
+        assert r.json()["error"] == "unavailable" and int(r.headers["retry-after"]) > 0
+        assert not list((tmp_path / "store").glob("jobs/alpha/*"))
     finally:
         stop(proc)

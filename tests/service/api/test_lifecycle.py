@@ -35,7 +35,7 @@ def test_refused_retry_keeps_a_pending_cancel(client, service_storage, redis_url
 
     r = client.post(f"/v1/jobs/{rec.id}/retry")
     assert r.status_code == 409, r.text
-    assert "only failed or cancelled jobs can be retried" in r.json()["detail"]
+    assert "only failed, degraded or cancelled jobs can be retried" in r.json()["detail"]
     after = client.get(f"/v1/jobs/{rec.id}").json()
     assert after == before  # a refused retry writes nothing
     assert live.cancel_requested(rec.id), "the refused retry cleared the cancel flag"
