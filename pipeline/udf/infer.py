@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +60,8 @@ class UDFPredictor:
         self.fused = fused
         self.block = block
         self.k = model.config.k
+        self._executor: ThreadPoolExecutor | None = None
+        self._executor_size = 0
         self._fast = (
             FusedUDF(
                 self.model,
@@ -88,6 +91,44 @@ class UDFPredictor:
         if self.fused:
             return 2048
         return 512 if torch.get_num_threads() == 1 else 8192
+
+    def _workers(self) -> int:
+        """Worker threads for the fused CPU path: as many as torch has threads. Each
+        runs whole chunks on one torch thread, so the many small products of the
+        cache-sized blocks never wait at a thread barrier (an OpenMP team over a
+        32-patch block spent most of its time synchronising: 2 threads were 3x
+        slower than 1 on the shared 2-core box)."""
+        if self._fast is None or self.device.type != "cpu":
+            return 1
+        return max(1, torch.get_num_threads())
+
+    def _pool(self, workers: int) -> ThreadPoolExecutor:
+        if self._executor is None or self._executor_size != workers:
+            if self._executor is not None:
+                self._executor.shutdown()
+            self._executor = ThreadPoolExecutor(
+                workers, thread_name_prefix="udf", initializer=torch.set_num_threads, initargs=(1,)
+            )
+            self._executor_size = workers
+        return self._executor
+
+    def _run(self, q: np.ndarray, p: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
+        """Values of rows [start, stop) into ``out`` (inference and autocast are
+        thread-local: entered here, in whichever thread runs the chunk)."""
+        autocast = torch.autocast(
+            self.device.type,
+            dtype=torch.bfloat16,
+            enabled=self.precision == "bf16" and self._fast is None,
+        )
+        with torch.inference_mode(), autocast:
+            qt = torch.from_numpy(q[start:stop]).to(self.device)
+            pt = torch.from_numpy(p[start:stop]).to(self.device)
+            if self._fast is not None:
+                u = self._fast(qt, pt)
+            else:
+                qn, pn, scale = normalise_patches(qt, pt)
+                u = self.model(qn, pn) * scale
+            out[start:stop] = u.float().cpu().numpy()
 
     def predict(
         self,
@@ -121,22 +162,23 @@ class UDFPredictor:
         m = q.shape[0]
         out = np.empty(m, dtype=np.float32)
         chunk = self.chunk or self._auto_chunk()
-        autocast = torch.autocast(
-            self.device.type,
-            dtype=torch.bfloat16,
-            enabled=self.precision == "bf16" and self._fast is None,
-        )
-        with torch.inference_mode(), autocast:
+        workers = self._workers()
+        if workers > 1:  # one chunk per worker thread, each on one torch thread
+            pool = self._pool(workers)
+            step = chunk * workers
+            for start in range(0, m, step):
+                stop = min(start + step, m)
+                size = -(-(stop - start) // workers)  # the last step split evenly too
+                ends = [(a, min(a + size, stop)) for a in range(start, stop, size)]
+                futures = [pool.submit(self._run, q, p, out, a, b) for a, b in ends]
+                for f, (_, b) in zip(futures, ends, strict=True):
+                    f.result()
+                    if progress is not None:
+                        progress(b / m)
+        else:
             for start in range(0, m, chunk):
                 stop = min(start + chunk, m)
-                qt = torch.from_numpy(q[start:stop]).to(self.device)
-                pt = torch.from_numpy(p[start:stop]).to(self.device)
-                if self._fast is not None:
-                    u = self._fast(qt, pt)
-                else:
-                    qn, pn, scale = normalise_patches(qt, pt)
-                    u = self.model(qn, pn) * scale
-                out[start:stop] = u.float().cpu().numpy()
+                self._run(q, p, out, start, stop)
                 if progress is not None:
                     progress(stop / m)
         if m == 0 and progress is not None:

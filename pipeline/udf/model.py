@@ -262,9 +262,10 @@ class FusedUDF:
     * linear maps that meet without a non-linearity are multiplied out once:
       ``att_k``/``att_q`` and the 1/sqrt(w) scale into one (w, w) map, ``att_v``
       into the head's first layer;
-    * with ``dtype=torch.bfloat16`` the per-point MLP and the attention products
-      run in bfloat16 (AMX/AVX512-BF16 units), accumulating in fp32; the
-      normalisation, the geometric fits, the query token and the head stay fp32.
+    * with ``dtype=torch.bfloat16`` the per-point layers 2-3 and the attention
+      products run in bfloat16 (AMX/AVX512-BF16 units), accumulating in fp32; the
+      normalisation, the first layer (on coordinates), the geometric fits, the
+      query token and the head stay fp32.
 
     The weights are copied at construction: rebuild it after changing the model.
     """
@@ -284,8 +285,10 @@ class FusedUDF:
             def t(x: Tensor, dt: torch.dtype = torch.float32) -> Tensor:
                 return x.detach().to(dt).t().contiguous()
 
-            self.w1 = model.point1.weight.detach().to(mlp).contiguous()  # (out, in)
-            self.b1 = model.point1.bias.detach().to(mlp)
+            # the first layer stays fp32 (its inputs are coordinates: bf16 would round
+            # them to 1/256 of the patch size, and it is 4 % of the FLOPs)
+            self.w1 = model.point1.weight.detach().float().contiguous()  # (out, in)
+            self.b1 = model.point1.bias.detach().float()
             self.w2 = model.point2.weight.detach().to(mlp).contiguous()
             self.b2 = model.point2.bias.detach().to(mlp)
             self.w3t, self.b3 = t(model.point3.weight, mlp), model.point3.bias.detach().float()
@@ -331,7 +334,7 @@ class FusedUDF:
         pn = pc.mul_(inv[:, :, None])
         vec = pn - qn[:, None, :]
         dist = vec.norm(dim=-1)
-        x = torch.cat([pn, vec, dist[..., None]], dim=-1).to(self.dtype).view(b * k, 7)
+        x = torch.cat([pn, vec, dist[..., None]], dim=-1).view(b * k, 7)
         near = torch.topk(dist, self.n_sorted, dim=1, largest=False, sorted=True).values
         geo = geometric_features(qn, pn) if self.model.n_geo else qn[:, :0]
         tok = torch.empty(b, 3 * self.w1.shape[0], dtype=torch.float32, device=queries.device)
@@ -352,7 +355,7 @@ class FusedUDF:
         self, x: Tensor, qn: Tensor, geo: Tensor, pooled: Tensor, g_out: Tensor, t_out: Tensor
     ) -> None:
         s, k = qn.shape[0], self.k
-        h = _linear_relu(x, self.w1, self.b1)
+        h = _linear_relu(x, self.w1, self.b1).to(self.dtype)
         h = _linear_relu(h, self.w2, self.b2)
         g = _amax_nonneg(h.view(s, k, -1)).float()
         c3 = torch.addmm(self.b3, g, self.w3g).to(self.dtype)
