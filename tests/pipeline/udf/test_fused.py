@@ -102,3 +102,19 @@ def test_predictor_paths_agree(patches):
         load_predictor(device="cpu", precision="fp16")
     with pytest.raises(ValueError, match="block"):
         FusedUDF(LocalUDFNet(ModelConfig()), block=0)
+
+
+def test_worker_threads_do_not_change_values(patches):
+    """Several torch threads run chunks in worker threads: same values as one thread."""
+    q, p = (t.numpy() for t in patches)
+    pred = load_predictor(device="cpu", chunk=37)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = pred.predict(q, p)
+        torch.set_num_threads(2)
+        assert pred._workers() == 2
+        two = pred.predict(q, p)
+    finally:
+        torch.set_num_threads(old)
+    np.testing.assert_array_equal(two, one)

@@ -54,7 +54,10 @@ def test_progress_and_abort(data):
     pred = load_predictor(device="cpu", chunk=100)
     seen = []
     pred.predict(data.queries, data.patches, progress=seen.append)
-    assert seen == pytest.approx([1 / 3, 2 / 3, 1.0])
+    # after each chunk (with several torch threads the last round of chunks is split
+    # evenly between the worker threads, so there may be more calls than chunks)
+    assert len(seen) >= 3 and seen[:2] == pytest.approx([1 / 3, 2 / 3])
+    assert seen[-1] == 1.0 and all(a < b for a, b in zip(seen, seen[1:], strict=False))
 
     def stop(f):
         raise KeyboardInterrupt
