@@ -30,11 +30,12 @@ def normalise_patches(
     pn : (m, k, 3) float
     scale : (m,) float
     """
-    allp = torch.cat([queries[:, None, :], patches], dim=1)
-    centre = allp.mean(dim=1, keepdim=True)
-    scale = (allp - centre).norm(dim=-1).amax(dim=1).clamp_min(eps)
-    inv = (1.0 / scale)[:, None, None]
-    return (queries[:, None, :] - centre)[:, 0] * inv[:, 0], (patches - centre) * inv, scale
+    centre = (queries + patches.sum(dim=1)) / (patches.shape[1] + 1)  # no (m, k+1, 3) copy
+    qc = queries - centre
+    pc = patches - centre[:, None, :]
+    scale = torch.maximum(qc.norm(dim=-1), pc.norm(dim=-1).amax(dim=1)).clamp_min(eps)
+    inv = (1.0 / scale)[:, None]
+    return qc * inv, pc * inv[:, :, None], scale
 
 
 N_GEO = 12  # geometric features per patch (see geometric_features)
@@ -325,13 +326,7 @@ class FusedUDF:
         (b,) float32
         """
         b, k, _ = patches.shape
-        centre = (queries + patches.sum(1)) / (k + 1)
-        qc = queries - centre
-        pc = patches - centre[:, None, :]
-        scale = torch.maximum(qc.norm(dim=-1), pc.norm(dim=-1).amax(1)).clamp_min(1e-12)
-        inv = (1.0 / scale)[:, None]
-        qn = qc * inv
-        pn = pc.mul_(inv[:, :, None])
+        qn, pn, scale = normalise_patches(queries, patches)
         vec = pn - qn[:, None, :]
         dist = vec.norm(dim=-1)
         x = torch.cat([pn, vec, dist[..., None]], dim=-1).view(b * k, 7)
