@@ -43,7 +43,7 @@ from .planning import QueryPlan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
 from .scale import DataScale, estimate_scale
-from .selfcheck import SelfCheck, self_check
+from .selfcheck import SelfCheck, check_tolerance, self_check
 
 __all__ = [
     "ProgressCallback",
@@ -283,6 +283,8 @@ def _mesh_on_grid(
             cut=cfg.extract.cut,
             device=cfg.runtime.device,
             progress=prog.stage("extract"),
+            support=norm.points,  # parts the data holds are kept (thin poles, wires)
+            support_tolerance=check_tolerance(spacing, grid.h),
         )
     except RuntimeError as exc:  # the extractor's "no surface below the iso-value"
         raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from .scale import point_spacing
 
-__all__ = ["MIN_COVERAGE", "MIN_PRECISION", "SelfCheck", "self_check"]
+__all__ = ["MIN_COVERAGE", "MIN_PRECISION", "SelfCheck", "check_tolerance", "self_check"]
 
 #: Below this coverage a mesh is degraded (EVAL: a failure includes coverage < 0.9).
 MIN_COVERAGE = 0.9
@@ -80,6 +80,12 @@ def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out
 
 
+def check_tolerance(spacing: float, voxel: float) -> float:
+    """How near a point must be to count as on the mesh: TOLERANCE_FACTOR x
+    max(spacing, voxel) (the extractor keeps parts by the same distance)."""
+    return TOLERANCE_FACTOR * max(float(spacing), float(voxel))
+
+
 def self_check(
     points: np.ndarray,
     vertices: np.ndarray,
@@ -106,7 +112,7 @@ def self_check(
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     s = point_spacing(pts, seed=seed) if spacing is None else float(spacing)
-    tol = TOLERANCE_FACTOR * max(s, float(voxel))
+    tol = check_tolerance(s, voxel)
     if len(v) == 0 or len(f) == 0 or len(pts) == 0:
         return SelfCheck(0.0, 0.0, tol, s, len(pts), "degraded", ("empty mesh",))
     used, f = np.unique(f.ravel(), return_inverse=True)  # vertices no face uses count not

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pipeline.device import resolve_device
 from pipeline.extract.cover import double_cover
@@ -41,6 +42,8 @@ AUTO_ISOS = (DEFAULT_ISO, 1.6, 2.0)
 #: level is tried. Above MAX the cut could not separate the layers (both kept).
 MIN_KEPT_FRACTION = 0.2
 MAX_KEPT_FRACTION = 0.85
+#: Support points that make a part worth keeping (see ``extract_mesh(support=)``).
+MIN_SUPPORT = 20
 
 
 @dataclass
@@ -76,6 +79,9 @@ def extract_mesh(
     schedule: ShrinkSchedule | None = None,
     cut_settings: CutSettings | None = None,
     min_component: float = 0.01,
+    support: np.ndarray | None = None,
+    support_tolerance: float | None = None,
+    min_support: int = MIN_SUPPORT,
 ) -> ExtractResult:
     """Extract the zero level set of an unsigned distance field sampled on a grid.
 
@@ -114,6 +120,12 @@ def extract_mesh(
     min_component : float
         Components with fewer faces than this fraction of the largest one are
         removed.
+    support : (p, 3) float, optional
+        The input points (world units of ``bounds``). Where the cut or the
+        small-component clean-up left at least ``min_support`` of them farther
+        than ``support_tolerance`` from the mesh, the cover's faces next to them
+        are put back and their components kept: a thin pole or wire whose
+        double cover the cut dropped whole stays in the mesh (issue 13).
 
     Returns
     -------
@@ -143,7 +155,7 @@ def extract_mesh(
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
             continue
-        x, faces, step_s, step_cpu, info = _cover_shrink_cut(
+        x, faces, dropped, step_s, step_cpu, info = _cover_shrink_cut(
             vol,
             level,
             h,
@@ -165,16 +177,26 @@ def extract_mesh(
             info["cut_ok"] = True
             break
         if best is None or kept > best[0]:
-            best = (kept, x, faces, info)
+            best = (kept, x, faces, dropped, info)
     else:
         if best is not None:  # every level failed: both layers beat almost nothing
-            _, x, faces, info = best
+            _, x, faces, dropped, info = best
         # the caller must not take this for a clean result (reconstruct's self-check)
         info["cut_ok"] = False
     info["iso_tried"] = tried
     c0 = time.process_time()
     t0 = time.perf_counter()
-    x, faces = _cleanup(x, faces, min_component=min_component)
+    sup = tol = None
+    if support is not None and len(support):
+        sup = (np.asarray(support, dtype=np.float64) - lo) / h  # grid-index units
+        tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
+        if cut:
+            faces, info["restored_supported_faces"] = _restore_supported(
+                x, faces, dropped, sup, tol, min_support
+            )
+    x, faces = _cleanup(
+        x, faces, min_component=min_component, support=sup, tol=tol, min_support=min_support
+    )
     timings["cleanup"] = time.perf_counter() - t0
     cpu["cleanup"] = time.process_time() - c0
     info.update(vertices=len(x), faces=len(faces), cpu_seconds=cpu)
@@ -193,8 +215,9 @@ def _cover_shrink_cut(
     cut: bool,
     cut_settings: CutSettings | None,
     report: Callable[[float], None],
-) -> tuple[np.ndarray, np.ndarray, dict[str, float], dict[str, float], dict]:
-    """One extraction attempt at ``iso``: cover, shrink, cut; ``faces`` index ``x``."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float], dict[str, float], dict]:
+    """One extraction attempt at ``iso``: cover, shrink, cut; ``faces`` (the kept
+    ones) and the cover's dropped faces index ``x``."""
     timings: dict[str, float] = {}
     cpu: dict[str, float] = {}
     c0 = time.process_time()
@@ -220,6 +243,8 @@ def _cover_shrink_cut(
     cpu["optimise"], c0 = time.process_time() - c0, time.process_time()
 
     t0 = time.perf_counter()
+    cover_faces = faces
+    kept_mask = np.ones(len(cover_faces), bool)
     info: dict = {
         "iso": iso,
         "grid": int(v.shape[0]),
@@ -231,8 +256,11 @@ def _cover_shrink_cut(
     }
     if cut:
         keep, rep = one_layer(x, faces, settings=cut_settings)
-        faces = faces[keep]
-        faces = faces[peel_flaps(x, faces)]
+        rows = np.flatnonzero(keep)
+        rows = rows[peel_flaps(x, faces[rows])]
+        kept_mask = np.zeros(len(cover_faces), bool)
+        kept_mask[rows] = True
+        faces = cover_faces[kept_mask]
         info.update(
             components=rep.components,
             sausages=rep.sausages,
@@ -245,7 +273,7 @@ def _cover_shrink_cut(
     timings["cut"] = time.perf_counter() - t0
     cpu["cut"] = time.process_time() - c0
     report(0.95)
-    return x, faces, timings, cpu, info
+    return x, faces, cover_faces[~kept_mask], timings, cpu, info
 
 
 class _Progress:
@@ -287,10 +315,65 @@ def _check_grid(udf: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.nda
     return vol, b[0].copy(), h
 
 
+def _support_counts(
+    x: np.ndarray, faces: np.ndarray, label: np.ndarray, sup: np.ndarray, tol: float
+) -> np.ndarray:
+    """Per label, the support points whose nearest face centroid (within ``tol``)
+    carries that label."""
+    cen = x[faces].mean(axis=1)
+    d, i = cKDTree(cen).query(sup, k=1, distance_upper_bound=tol + 1.0)
+    ok = np.isfinite(d)
+    return np.bincount(label[i[ok]], minlength=int(label.max()) + 1)
+
+
+def _restore_supported(
+    x: np.ndarray,
+    faces: np.ndarray,
+    dropped: np.ndarray,
+    sup: np.ndarray,
+    tol: float,
+    min_support: int,
+) -> tuple[np.ndarray, int]:
+    """Put back the cover faces next to support points the kept faces miss.
+
+    The cut keeps one of the cover's two layers; where a part is thinner than
+    the cover's offset (a pole, a wire, a railing 1-3 spacings across) it can
+    drop both, and the part vanishes while its points are there. The
+    ``dropped`` faces within ``tol`` (+ a voxel) of such uncovered points come
+    back, per connected piece, when at least ``min_support`` points need it;
+    both layers of a thin part may come back, which lies on the data (a double
+    wall) instead of losing it.
+    """
+    used = np.unique(faces.ravel()) if len(faces) else np.zeros(0, np.int64)
+    if len(used):
+        d, _ = cKDTree(x[used]).query(sup, k=1, distance_upper_bound=tol)
+        lost = sup[~np.isfinite(d)]
+    else:
+        lost = sup
+    if len(lost) < min_support or len(dropped) == 0:
+        return faces, 0
+    cen = x[dropped].mean(axis=1)
+    d, _ = cKDTree(lost).query(cen, k=1, distance_upper_bound=tol + 1.0)
+    near = dropped[np.isfinite(d)]
+    if len(near) == 0:
+        return faces, 0
+    comp = face_components(near)
+    back = near[_support_counts(x, near, comp, lost, tol)[comp] >= min_support]
+    return (np.concatenate([faces, back]) if len(back) else faces), int(len(back))
+
+
 def _cleanup(
-    x: np.ndarray, faces: np.ndarray, *, min_component: float
+    x: np.ndarray,
+    faces: np.ndarray,
+    *,
+    min_component: float,
+    support: np.ndarray | None = None,
+    tol: float | None = None,
+    min_support: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Drop degenerate faces and tiny components; make edges and vertices manifold."""
+    """Drop degenerate faces and tiny components (unless ``min_support`` support
+    points lie on one: a small part the data holds is a part, not debris);
+    make edges and vertices manifold."""
     if len(faces) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     tri = x[faces]
@@ -303,7 +386,10 @@ def _cleanup(
     if len(faces):
         comp = face_components(faces)
         size = np.bincount(comp)
-        faces = faces[size[comp] >= min_component * size.max()]
+        big = size >= min_component * size.max()
+        if support is not None and tol is not None and not big.all():
+            big |= _support_counts(x, faces, comp, support, tol) >= min_support
+        faces = faces[big[comp]]
     x, faces = compact(x, faces)
     x, faces = split_non_manifold_vertices(x, faces)
     return x, faces

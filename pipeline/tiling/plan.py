@@ -193,6 +193,17 @@ def _assign(
     return np.concatenate(point_ids), np.concatenate(tile_ids)
 
 
+def tile_config(config: ReconstructConfig | None = None) -> ReconstructConfig:
+    """The configuration every tile of a scan runs with, the plan's overlap
+    included: a tile's grid is its lattice box, so no coarser retry (it would
+    break the seams), and the data-scaled radius at most r0 s_max, so the
+    overlap stays what the paper's radii need (a 3 r0 cap would double it)."""
+    cfg = config if config is not None else ReconstructConfig()
+    return cfg.replace(
+        retry_coarser=False, scale_cap=min(cfg.sampling.scale_cap, cfg.radius.max_factor)
+    )
+
+
 def overlap_voxels_for(config: ReconstructConfig, *, extra_voxels: int = 2) -> int:
     """Points overlap (voxels per side) so that every site of a core sees all
     of its patch neighbours: twice the largest patch radius of ``config``
@@ -200,8 +211,9 @@ def overlap_voxels_for(config: ReconstructConfig, *, extra_voxels: int = 2) -> i
     the overlap with it), converted from unit-cube units to voxels, plus
     ``extra_voxels`` for the extractor's smoothing near the seam.
     """
-    radius = config.max_patch_radius
-    return int(math.ceil(2.0 * radius / grid_voxel_normalised(config.resolution))) + int(
+    cfg = tile_config(config)
+    radius = cfg.max_patch_radius
+    return int(math.ceil(2.0 * radius / grid_voxel_normalised(cfg.resolution))) + int(
         extra_voxels
     )
 
@@ -248,7 +260,7 @@ def plan_tiles(
         raise ValueError(f"bounds must be a finite (2, 3) [min, max] box, got {b!r}")
     if not (voxel > 0 and math.isfinite(voxel)):
         raise ValueError(f"voxel must be a positive number, got {voxel!r}")
-    cfg = config if config is not None else ReconstructConfig()
+    cfg = tile_config(config)
     resolution = cfg.resolution
     ov = overlap_voxels_for(cfg) if overlap_voxels is None else int(overlap_voxels)
     core_vox = resolution - 2 - 2 * (ov + int(margin_voxels))

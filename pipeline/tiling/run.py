@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.config import ReconstructConfig
 from pipeline.queries import grid_margin
 from pipeline.tiling.merge import MergedMesh, TileMesh, merge_tiles
-from pipeline.tiling.plan import Tile, TilingPlan
+from pipeline.tiling.plan import Tile, TilingPlan, tile_config
 from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import TileManifest, tile_scan
 
@@ -75,9 +75,7 @@ class PipelineTile:
         import pipeline.reconstruct as rec
         from pipeline.io import PointCloud, PointCloudError
 
-        base = self.config if self.config is not None else ReconstructConfig()
-        # a tile's grid is its lattice box: a coarser retry would break the seams
-        opts = base.replace(resolution=plan.resolution, retry_coarser=False)
+        opts = tile_config(self.config).replace(resolution=plan.resolution)
         if self.sigma_percentiles is not None:
             opts = opts.replace(sigma_percentiles=tuple(self.sigma_percentiles))
         unit = tile_unit_cube(tile, plan)
