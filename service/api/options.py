@@ -25,6 +25,7 @@ from pydantic import BaseModel, Field, ValidationError, create_model, field_vali
 from core.config import Settings
 from core.jobs import MESH_FORMATS
 from pipeline.config import (
+    AUTO,
     OPTIONS,
     ConfigError,
     Mode,
@@ -175,6 +176,9 @@ def form_schema() -> dict[str, Any]:
             prop["enum"] = [m.value for m in kind]
         elif kind is int:
             prop["type"] = "integer"
+        elif name == "resolution":  # an even integer or "auto" (the data's grid)
+            del prop["type"]
+            prop["anyOf"] = [{"type": "integer"}, {"type": "string", "enum": [AUTO]}]
         elif name == "tile_meshes":
             prop["type"] = "boolean"
         elif name in ("formats", "tags"):

@@ -188,7 +188,8 @@ def test_delete_removes_everything(client, service_storage):
     job = wait_for(client, r.json()["id"])
     assert job["state"] == "succeeded"
     prefix = f"jobs/alpha/{job['id']}/"
-    assert len(list(service_storage.list(prefix))) == 4  # input, job.json, mesh.ply, report.json
+    # input, job.json, mesh.ply, report.json, preview/points.ply (the viewer's overlay)
+    assert len(list(service_storage.list(prefix))) == 5
     assert client.post(f"/v1/jobs/{job['id']}/retry").status_code == 409
     assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404

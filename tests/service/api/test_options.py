@@ -60,7 +60,8 @@ def test_form_schema_follows_the_pipeline_options(client):
     form = schema["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["multipart/form-data"]
     props = form["schema"]["properties"]
     assert props["mode"]["enum"] == [m.value for m in Mode]
-    assert props["resolution"]["type"] == "integer"
+    assert {"type": "integer"} in props["resolution"]["anyOf"]  # or "auto": the data's grid
+    assert {"type": "string", "enum": ["auto"]} in props["resolution"]["anyOf"]
     assert OPTIONS["resolution"].help in props["resolution"]["description"]
     upload = schema["components"]["schemas"]["UploadCreate"]["properties"]
     assert {"mode", "resolution", "formats", "voxel", "tile_meshes"} <= set(upload)
