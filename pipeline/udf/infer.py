@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -62,6 +63,7 @@ class UDFPredictor:
         self.k = model.config.k
         self._executor: ThreadPoolExecutor | None = None
         self._executor_size = 0
+        self._executor_pid = 0
         self._fast = (
             FusedUDF(
                 self.model,
@@ -103,9 +105,13 @@ class UDFPredictor:
         return max(1, torch.get_num_threads())
 
     def _pool(self, workers: int) -> ThreadPoolExecutor:
+        # a forked child (tiling workers) inherits the pool object but not its threads
+        if self._executor is not None and self._executor_pid != os.getpid():
+            self._executor = None
         if self._executor is None or self._executor_size != workers:
             if self._executor is not None:
                 self._executor.shutdown()
+            self._executor_pid = os.getpid()
             self._executor = ThreadPoolExecutor(
                 workers, thread_name_prefix="udf", initializer=torch.set_num_threads, initargs=(1,)
             )
