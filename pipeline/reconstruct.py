@@ -404,9 +404,11 @@ def reconstruct(
     data = estimate_scale(norm.points)  # the scan's own spacing and noise, unit-cube units
     run_cfg, grid_choice = _choose_grid(cfg, data)
     timings["normalise"] = time.perf_counter() - t
+    prog("patch", 0.2)  # each step ends at a callback: a cancel waits for one step at most
     t = time.perf_counter()
     predictor = _load_predictor(cfg.runtime.weights, cfg.runtime.device)
     load_seconds = time.perf_counter() - t  # cached after the first call
+    prog("patch", 0.4)
     spacing = data.spacing
     run = _mesh_on_grid(run_cfg, norm, pc, predictor, prog, spacing)
     run.plan.seconds["load_model"] = load_seconds
