@@ -10,6 +10,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 
+def _int_or_word(text: str) -> int | str:
+    from pipeline.cli.reconstruct import _int_or_word as parse
+
+    return parse(text)
+
+
 def _shared_data() -> Path:
     for c in (os.environ.get("GEOLA_SHARED", ""), "../shared", "/work/shared"):
         if c and (Path(c) / "data" / "meshes").is_dir():
@@ -44,7 +50,20 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
         nargs="+",
         help="GT mesh stems (default: the suite's); scans suite: scan file names, stems or globs",
     )
-    p.add_argument("--resolution", type=int, help="ours' grid resolution (default: the suite's)")
+    p.add_argument(
+        "--resolution",
+        type=_int_or_word,
+        help="ours' grid resolution, or 'auto' (the data's grid, the product default; "
+        "default: the suite's)",
+    )
+    p.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="records.json of earlier runs: their runs of methods this run did not run are "
+        "added to the tables (e.g. the peers, which do not depend on our grid)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--out", type=Path, help="output folder (default results/<suite>)")
     p.add_argument("--meshes", type=Path, help="GT mesh folder (default shared data/meshes)")
@@ -210,6 +229,32 @@ def _run(args: argparse.Namespace) -> int:
                 rec.get("scans", []),
                 runtime=rec.get("meta", {}).get("runtime_s", rec.get("elapsed_s", 0.0)),
             )
-        return run_suite(cfg, log=lambda s: print(s, flush=True))
+        data = run_suite(cfg, log=lambda s: print(s, flush=True))
+        if args.merge:
+            data = _merged(cfg, data, args.merge)
+        return data
 
     return _publish(args, out / "summary.md", produce, readme_section)
+
+
+def _merged(cfg, data: dict, paths: list[Path]) -> dict:
+    """This run's records plus, from each earlier run, the records of methods this
+    run did not run on the (variant, shape) blocks it did; tables rewritten."""
+    from pipeline.evaluation.suite import load_records, write_report
+
+    records = list(data["records"])
+    ran = {r["method"] for r in records}
+    blocks = {(r["variant"], r["shape"]) for r in records}
+    for path in paths:
+        other = load_records(path)["records"]
+        records += [
+            r for r in other if r["method"] not in ran and (r["variant"], r["shape"]) in blocks
+        ]
+    cfg.extra["merged_from"] = [str(p) for p in paths]
+    return write_report(
+        cfg,
+        records,
+        data["floors"],
+        data.get("scans", []),
+        runtime=data.get("meta", {}).get("runtime_s", 0.0),
+    )

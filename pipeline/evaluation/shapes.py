@@ -54,7 +54,16 @@ SUITES: dict[str, dict] = {
         "scans": True,
         "preview_variant": "noisy",
     },
-    # the product's default grid: an estimated 4-5 h on 2 CPU cores (minutes on a GPU)
+    # the product's defaults: the grid from the data ("auto", at most 256)
+    "product": {
+        "shapes": None,
+        "variants": ("noisy", "outliers", "sparse", "clean"),
+        "methods": METHODS,
+        "resolution": "auto",
+        "scans": False,
+        "preview_variant": "noisy",
+    },
+    # the 256 grid: an estimated 4-5 h on 2 CPU cores (minutes on a GPU)
     "dev256": {
         "shapes": None,
         "variants": ("noisy", "outliers", "sparse", "clean"),

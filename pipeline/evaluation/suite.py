@@ -50,7 +50,7 @@ class SuiteConfig:
     shapes: Sequence[str] | None = None
     variants: Sequence[str] = VARIANTS
     methods: Sequence[str] = METHODS
-    resolution: int = 256
+    resolution: int | str = 256
     device: str = "auto"
     scans: bool = True
     preview_variant: str | None = "noisy"
