@@ -242,6 +242,9 @@ class ExtractConfig:
         None, "iso-value in grid spacings (None: 1.2 h, retried at 1.6/2.0 h when the cut fails)"
     )
     cut: bool = _opt(True, "min-cut the double cover to one layer (open surfaces)")
+    snap: bool = _opt(
+        True, "move vertices onto the local planes of the input points (sub-voxel; not at creases)"
+    )
     retry_coarser: bool = _opt(
         True, "when the self-check fails, retry once on a grid half as fine and keep the better"
     )
@@ -251,7 +254,7 @@ class ExtractConfig:
             isinstance(self.iso, int | float) and math.isfinite(self.iso) and self.iso > 0
         ):
             _fail("iso", self.iso, "a finite number > 0 or None")
-        for name in ("cut", "retry_coarser"):
+        for name in ("cut", "snap", "retry_coarser"):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), "true or false")
 

@@ -44,6 +44,7 @@ from .queries import Grid
 from .report import build_report
 from .scale import DataScale, estimate_scale
 from .selfcheck import SelfCheck, check_tolerance, self_check
+from .snap import snap_to_points
 
 __all__ = [
     "ProgressCallback",
@@ -290,6 +291,8 @@ def _mesh_on_grid(
         raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
     if len(ext.faces) == 0:
         raise ReconstructionError(f"{pc.source}: the extractor found no surface")
+    if cfg.extract.snap:  # sub-voxel: onto the surface the points define
+        ext.vertices, ext.info["snap"] = snap_to_points(ext.vertices, norm.points, max_shift=grid.h)
     check = self_check(norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=spacing)
     if not ext.info.get("cut_ok", True):
         kept = ", ".join(f"{a['kept_fraction']:.1%} at {a['iso']} h" for a in ext.info["iso_tried"])
