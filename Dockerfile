@@ -30,7 +30,7 @@ RUN useradd --create-home --uid 10001 geola \
 USER geola
 
 ENV GEOLA_STORAGE_DIR=/data/storage \
-    GEOLA_SPOOL_DIR=/spool
+    GEOLA_TEMP_DIR=/spool
 EXPOSE 8000
 
 CMD ["uvicorn", "service.api.main:app", "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]

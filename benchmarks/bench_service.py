@@ -64,7 +64,7 @@ def start_stack(
         "GEOLA_S3_BUCKET": f"bench-{tag}", "GEOLA_S3_ACCESS_KEY": sw.access_key,
         "GEOLA_S3_SECRET_KEY": sw.secret_key, "GEOLA_REDIS_URL": "redis://127.0.0.1:6379/14",
         "GEOLA_REDIS_PREFIX": f"geola-bench-{tag}:", "GEOLA_QUEUE_GPU": f"gpu-b{tag}",
-        "GEOLA_QUEUE_CPU": f"cpu-b{tag}", "GEOLA_DEVICE": "cpu", "GEOLA_SPOOL_DIR": str(tmp),
+        "GEOLA_QUEUE_CPU": f"cpu-b{tag}", "GEOLA_DEVICE": "cpu", "GEOLA_TEMP_DIR": str(tmp),
         "GEOLA_API_KEYS": json.dumps({hashlib.sha256(key.encode()).hexdigest(): "bench"}),
         "GEOLA_MAX_UPLOAD_BYTES": str(4 * 1024**3), "GEOLA_PROGRESS_WRITE_INTERVAL_S": "0.5",
         "GEOLA_UPLOAD_PART_BYTES": str(8 * 1024**2),

@@ -45,10 +45,12 @@ class Settings(BaseSettings):
     recovery_interval_s: float = 15.0
     progress_write_interval_s: float = 2.0
     storage_retries: int = 5
+    serve_max_restarts: int = 5  # geola serve: restarts of a dead child before it gives up
+    worker_nice: int = 10  # os.nice() of worker processes, so the API stays responsive
 
     # uploads and downloads
     max_upload_bytes: int = 2 * 1024**3
-    spool_dir: Path | None = None  # temp files for uploads; None = the system temp dir
+    temp_dir: Path | None = None  # every temp file (core/tempdir.py); None = <tmp>/geola-<uid>
     api_storage_connect_timeout_s: float = 2.0  # the API's storage calls (a hang -> 503)
     api_storage_read_timeout_s: float = 10.0
     validate_full_bytes: int = 64 * 1024**2  # larger scans: header + sample at the edge

@@ -5,8 +5,9 @@ module only when the command runs (the library never imports the service).
 
 Starts what is missing (Redis, and SeaweedFS when the S3 backend is asked for
 without an endpoint), one Celery worker per GPU (CUDA_VISIBLE_DEVICES) or one
-CPU worker, and the API; prints the URL and an API key; stops everything it
-started on Ctrl-C or SIGTERM.
+CPU worker, and the API; prints the URL and an API key; restarts a child that
+dies, with backoff (:mod:`service.supervise`), or exits non-zero naming it after
+``GEOLA_SERVE_MAX_RESTARTS``; stops everything it started on Ctrl-C or SIGTERM.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from .supervise import ChildFailed, Supervisor
 
 
 def _gpus() -> list[str]:
@@ -69,31 +72,27 @@ def run(args: argparse.Namespace) -> int:
 
     get_settings.cache_clear()
     settings = get_settings()
-    started: list = []  # what we started, stopped in reverse order
-
-    def shutdown(*_a) -> None:
-        for item in reversed(started):
-            try:
-                item.stop() if hasattr(item, "stop") else stack.stop(item)
-            except Exception as exc:  # keep stopping the rest
-                print(f"geola serve: stopping {item}: {exc}", file=sys.stderr)
-        started.clear()
+    sup = Supervisor(max_restarts=settings.serve_max_restarts, state_file=data / "serve.json")
 
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        redis_proc = stack.ensure_redis(settings.redis_url, log=logs / "redis.log")
-        if redis_proc is not None:
-            started.append(redis_proc)
-            print(f"started redis-server for {settings.redis_url}")
+        redis_url = settings.redis_url
+        if not stack.redis_ping(redis_url):
+            sup.add("redis", lambda: stack.ensure_redis(redis_url, log=logs / "redis.log"))
+            print(f"started redis-server for {redis_url}")
         if settings.storage_backend == "local":
             if "GEOLA_STORAGE_DIR" not in os.environ:
                 env["GEOLA_STORAGE_DIR"] = str(data / "storage")
         elif not settings.s3_endpoint_url:
             ak, sk = _seaweed_credentials(data / "seaweed")
-            sw = stack.start_seaweed(
-                data / "seaweed", access_key=ak, secret_key=sk, log=logs / "seaweed.log"
-            )
-            started.append(sw)
+            port = stack.free_port()
+            sw = sup.add(
+                "seaweedfs",
+                lambda: stack.start_seaweed(
+                    data / "seaweed", access_key=ak, secret_key=sk, s3_port=port,
+                    log=logs / "seaweed.log",
+                ),
+            )  # fmt: skip
             env.update(
                 GEOLA_S3_ENDPOINT_URL=sw.endpoint, GEOLA_S3_ACCESS_KEY=ak, GEOLA_S3_SECRET_KEY=sk
             )
@@ -108,22 +107,27 @@ def run(args: argparse.Namespace) -> int:
         gpus = _gpus() if args.workers == "auto" else []
         n_cpu = (0 if gpus else 1) if args.workers == "auto" else int(args.workers)
         for i, gpu in enumerate(gpus):
-            started.append(
-                stack.start_worker(
+            sup.add(
+                f"worker-gpu{gpu}",
+                lambda i=i, gpu=gpu: stack.start_worker(
                     env, queues=queues if i == 0 else [settings.queue_gpu], name=f"gpu{gpu}@%h",
                     log=logs / f"worker-gpu{gpu}.log",
                     extra_env={"CUDA_VISIBLE_DEVICES": gpu, "GEOLA_DEVICE": "cuda"},
-                )
+                ),
             )  # fmt: skip
         for i in range(n_cpu):
-            started.append(
-                stack.start_worker(
+            sup.add(
+                f"worker-cpu{i}",
+                lambda i=i: stack.start_worker(
                     env, queues=queues, name=f"cpu{i}@%h", log=logs / f"worker-cpu{i}.log",
                     extra_env={"CUDA_VISIBLE_DEVICES": "", "GEOLA_DEVICE": "cpu"},
-                )
+                ),
             )  # fmt: skip
         n_workers = len(gpus) + n_cpu
-        started.append(stack.start_api(env, host=args.host, port=args.port, log=logs / "api.log"))
+        sup.add(
+            "api",
+            lambda: stack.start_api(env, host=args.host, port=args.port, log=logs / "api.log"),
+        )
         url = f"http://{args.host}:{args.port}"
         kinds = f"{len(gpus)} GPU + {n_cpu} CPU" if gpus else f"{n_cpu} CPU"
         print(f"API: {url}  (docs {url}/docs)   workers: {kinds}   logs: {logs}")
@@ -144,18 +148,16 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(1)
             print(json.dumps(body))
             return 0 if body.get("status") == "ready" else 1
-        print("Ctrl-C stops everything started here.")
-        while True:
-            for proc in started:
-                p = getattr(proc, "proc", proc)
-                if p.poll() is not None:
-                    print(f"geola serve: {p.args[:4]} exited with {p.returncode}", file=sys.stderr)
-                    return 1
-            time.sleep(1)
+        print("Ctrl-C stops everything started here; a child that dies is restarted.", flush=True)
+        sup.watch()
+    except ChildFailed as exc:
+        print(f"geola serve: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 0
     finally:
-        shutdown()
+        sup.stop_all()
+    return 0
 
 
 def _interrupt(*_args) -> None:

@@ -96,7 +96,7 @@ def service_env(tmp_path_factory, redis_url, redis_prefix, seaweed, api_keys) ->
         "GEOLA_JOB_TIME_LIMIT_S": "900",
         "GEOLA_METRICS_MAX_POINTS": "20000",
         "GEOLA_GT_METRIC_SAMPLES": "20000",
-        "GEOLA_SPOOL_DIR": str(spool),
+        "GEOLA_TEMP_DIR": str(spool),
         "OMP_NUM_THREADS": "1",
         "MKL_NUM_THREADS": "1",
         "PYTHONUNBUFFERED": "1",

@@ -193,6 +193,13 @@ def run_job(
         live.release_run(job_id, token)
 
 
+def job_temp_dir(settings) -> Path:
+    """This worker process's folder in the service temp dir (swept if the process dies)."""
+    from core.tempdir import process_dir
+
+    return process_dir(settings.temp_dir, "worker")
+
+
 def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, hb) -> str:
     from pipeline.io import read_points
     from pipeline.reconstruct import reconstruct
@@ -219,7 +226,7 @@ def _run_leased(rec: JobRecord, *, settings, store: JobStore, live, owner: str, 
         return f"skipped: already {rec.state}"
     live.set_progress(rec.id, "fetch", 0.0)
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix=f"geola-job-{rec.id}-") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"job-{rec.id}-", dir=job_temp_dir(settings)) as tmp:
         tmpd = Path(tmp)
         src = tmpd / Path(rec.input.filename).name
         store.storage.get_file(rec.input.key, src)

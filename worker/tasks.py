@@ -7,7 +7,7 @@ import os
 import random
 import socket
 
-from celery.signals import worker_ready, worker_shutdown
+from celery.signals import worker_init, worker_ready, worker_shutdown
 
 from core.config import get_settings
 from core.jobs import JobStore
@@ -15,6 +15,7 @@ from core.lifecycle import Event, TransitionRefused, apply
 from core.live import Live
 from core.storage import TransientStorageError, make_storage
 from core.tasks import TASK_RECONSTRUCT, TASK_RECOVER, send_reconstruct
+from core.tempdir import sweep
 
 from .app import celery_app
 from .recovery import Reaper, recover_orphans
@@ -93,10 +94,24 @@ def recover() -> list[str]:
 _reaper: Reaper | None = None
 
 
+@worker_init.connect
+def _lower_priority(**_kw) -> None:
+    """Before the pool forks: the worker yields the CPU to the API (GEOLA_WORKER_NICE)."""
+    if _settings.worker_nice:
+        os.nice(_settings.worker_nice)
+    sweep(_settings.temp_dir)  # temp folders of workers and APIs that were killed
+
+
+def _reaper_resources() -> tuple[JobStore, Live]:
+    """Each reaper pass also removes the temp folders of pool children that died."""
+    sweep(_settings.temp_dir)
+    return resources()
+
+
 @worker_ready.connect
 def _start_reaper(**_kw) -> None:
     global _reaper
-    _reaper = Reaper(resources, enqueue, _settings.recovery_interval_s)
+    _reaper = Reaper(_reaper_resources, enqueue, _settings.recovery_interval_s)
     _reaper.start()
 
 

@@ -38,7 +38,7 @@ from pipeline.tiling.schedule import share_scan_schedule
 from pipeline.tiling.tiler import MANIFEST, TileManifest, tile_scan
 
 from .outputs import job_config, store_outputs
-from .runner import ends_job, finish_job
+from .runner import ends_job, finish_job, job_temp_dir
 
 log = logging.getLogger("geola.worker.tiled")
 
@@ -105,7 +105,7 @@ def fan_out(
         return f"skipped: {'no such job' if rec is None else 'already ' + rec.state}"
     t0 = time.perf_counter()
     prefix = tiles_prefix(rec)
-    with tempfile.TemporaryDirectory(prefix=f"geola-tile-{job_id}-") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"tile-{job_id}-", dir=job_temp_dir(settings)) as tmp:
         src = Path(tmp) / Path(rec.input.filename).name
         store.storage.get_file(rec.input.key, src)
         try:
@@ -175,7 +175,7 @@ def run_tile(
         except ValueError as exc:
             _finish_tiled(store, live, rec, Event.FAIL, f"{type(exc).__name__}: {exc}")
             return "failed"
-    with tempfile.TemporaryDirectory(prefix=f"geola-{job_id}-{name}-") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"{job_id}-{name}-", dir=job_temp_dir(settings)) as tmp:
         d = Path(tmp)
         store.storage.get_file(prefix + MANIFEST, d / MANIFEST)
         store.storage.get_file(prefix + f"{name}.npy", d / f"{name}.npy")
@@ -214,7 +214,7 @@ def merge_job(tenant: str, job_id: str, *, settings: Any, store: Any, live: Any)
     _update(store, rec, stage="merge", progress=95.0)
     t0 = time.perf_counter()
     prefix = tiles_prefix(rec)
-    with tempfile.TemporaryDirectory(prefix=f"geola-merge-{job_id}-") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"merge-{job_id}-", dir=job_temp_dir(settings)) as tmp:
         d = Path(tmp)
         store.storage.get_file(prefix + MANIFEST, d / MANIFEST)
         manifest = TileManifest.load(d)

@@ -11,6 +11,7 @@ from core.jobs import JobStore
 from core.live import Live
 from core.storage import make_storage
 from core.tasks import make_celery
+from core.tempdir import process_dir, sweep
 
 from ..dashboard import mount as mount_dashboard
 from ..keys import KeyRegistry
@@ -39,6 +40,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.services = make_services(settings or get_settings())
+        temp = app.state.services.settings.temp_dir
+        sweep(temp)  # folders of API/worker processes that died (SIGKILL) with temp files
+        process_dir(temp, "api")
         yield
 
     app = FastAPI(

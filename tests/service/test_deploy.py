@@ -31,6 +31,10 @@ def test_services_and_health_checks(compose):
         deps = services[name]["depends_on"]
         assert deps["redis"]["condition"] == deps["seaweedfs"]["condition"] == "service_healthy"
     assert "/readyz" in " ".join(services["api"]["healthcheck"]["test"])
+    for name, svc in services.items():  # a container that dies comes back (docker's supervision)
+        assert svc.get("restart") in ("unless-stopped", "always", "on-failure"), name
+        hc = svc["healthcheck"]
+        assert hc.get("interval") and hc.get("retries", 0) >= 1, name
     assert set(compose["volumes"]) >= {"redis-data", "seaweed-data"}
     assert services["redis"]["volumes"][0].startswith("redis-data:")
     assert services["seaweedfs"]["volumes"][0].startswith("seaweed-data:")
@@ -88,6 +92,9 @@ def test_dockerfile():
     assert re.search(r'pip install .*"\.\[service\]"', text)
     assert not re.search(r"pip install[^\n]*\btorch\b(?!==)", text)  # never an unpinned torch
     assert "USER geola" in text and "EXPOSE 8000" in text
+    fields = {f"GEOLA_{n.upper()}" for n in Settings.model_fields}
+    for var in re.findall(r"\b(GEOLA_[A-Z0-9_]+)=", text):
+        assert var in fields, f"Dockerfile: {var} is not a setting"
     cmd = re.search(r"^CMD (.+)$", text, flags=re.M).group(1)
     assert "service.api.main:app" in cmd
     pyproject = (REPO / "pyproject.toml").read_text()

@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse, RedirectResponse, Response, Streamin
 from core import lifecycle
 from core.jobs import InputFile, JobRecord, JobState, content_type, new_job_id
 from core.lifecycle import TransitionRefused
+from core.tempdir import process_dir
 
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
 from ...validation import InvalidUpload, ValidationBusy, validate_mesh, validate_upload
@@ -85,7 +86,7 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
             request.headers.get("content-type", ""),
             request.stream(),
             limit=s.max_upload_bytes,
-            spool_dir=s.spool_dir,
+            spool_dir=process_dir(s.temp_dir, "api"),
         )
     except UploadTooLarge as exc:
         raise HTTPException(413, str(exc)) from None

@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse
 
 from core.jobs import InputFile, new_job_id, now_iso, valid_job_id
 from core.storage import NotFound
+from core.tempdir import process_dir
 
 from ...validation import InvalidUpload, ValidationBusy, validate_upload
 from ..deps import Services, ServicesDep, TenantDep
@@ -141,7 +142,7 @@ def _finish(services: Services, tenant: str, up: dict) -> tuple[int, str | None]
     if size > s.max_upload_bytes:
         return 413, f"upload of {size} bytes exceeds the limit of {s.max_upload_bytes}"
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="geola-up-", dir=s.spool_dir) as tmp:
+    with tempfile.TemporaryDirectory(prefix="geola-up-", dir=process_dir(s.temp_dir, "api")) as tmp:
         local = Path(tmp) / up["filename"]
         storage.get_file(up["key"], local)
         try:
