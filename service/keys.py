@@ -7,8 +7,9 @@ keeping lookup a dict access. Two sources are merged: ``GEOLA_API_KEYS``
 ``_system/api-keys.json`` in storage, which ``python -m service.keys create``
 edits.
 
-Usage: ``python -m service.keys create TENANT`` (prints a new key once),
-``python -m service.keys hash KEY``, ``python -m service.keys list``.
+Usage: ``geola keys create TENANT`` (prints a new key once), ``geola keys list``,
+``geola keys revoke PREFIX``, ``geola keys hash KEY`` (``python -m service.keys``
+is the same tool).
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import secrets
 import sys
 import time
+from pathlib import Path
 
 from core.jobs import check_tenant, now_iso
 from core.storage import NotFound, Storage
@@ -103,33 +106,49 @@ class KeyRegistry:
 MIN_SELECTOR = 8
 
 
-def main(argv: list[str] | None = None) -> int:
-    from core.config import get_settings
+def tool_settings(data_dir: Path):
+    """The service's settings as ``geola serve`` in ``data_dir`` gives them to its API.
+
+    GEOLA_* variables already set win; then the storage settings a running (or last)
+    ``geola serve`` recorded in ``DATA_DIR/serve.json`` (S3 endpoint, and the
+    credentials of the SeaweedFS it started); else local storage in
+    ``DATA_DIR/storage``, an absolute path, as serve uses it."""
+    from core.config import Settings
+
+    env: dict[str, str] = {}
+    state = data_dir / "serve.json"
+    if state.is_file():
+        env.update(json.loads(state.read_text()).get("env", {}))
+    creds = data_dir / "seaweed" / "credentials.json"
+    if env.get("GEOLA_S3_ENDPOINT_URL") and creds.is_file():
+        c = json.loads(creds.read_text())
+        env.update(GEOLA_S3_ACCESS_KEY=c["access_key"], GEOLA_S3_SECRET_KEY=c["secret_key"])
+    env.setdefault("GEOLA_STORAGE_DIR", str((data_dir / "storage").resolve()))
+    env.update({k: v for k, v in os.environ.items() if k.startswith("GEOLA_")})
+    fields = {f"GEOLA_{n.upper()}": n for n in Settings.model_fields}
+    return Settings(**{fields[k]: v for k, v in env.items() if k in fields})
+
+
+def run(args: argparse.Namespace) -> int:
     from core.storage import make_storage
 
-    parser = argparse.ArgumentParser(
-        prog="python -m service.keys", description=__doc__.split("\n")[0]
-    )
-    sub = parser.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("create", help="create a key for a tenant and print it (once)")
-    c.add_argument("tenant")
-    c.add_argument("--label")
-    h = sub.add_parser("hash", help="print the sha256 digest of a key (for GEOLA_API_KEYS)")
-    h.add_argument("key")
-    sub.add_parser("list", help="list stored digests (prefixes) and tenants")
-    r = sub.add_parser("revoke", help="remove stored keys whose digest starts with PREFIX")
-    r.add_argument("prefix")
-    args = parser.parse_args(argv)
     if args.cmd == "hash":
         print(hash_key(args.key))
         return 0
-    settings = get_settings()
+    settings = tool_settings(args.data_dir)
     reg = KeyRegistry(make_storage(settings), settings.api_keys)
+    where = (
+        f"s3 {settings.s3_endpoint_url or 'AWS'}/{settings.s3_bucket}"
+        if settings.storage_backend == "s3"
+        else f"local {settings.storage_dir}"
+    )
     if args.cmd == "create":
         print(reg.create(args.tenant, label=args.label))
+        print(f"stored in {where}", file=sys.stderr)
     elif args.cmd == "list":
         for digest, v in reg.entries().items():
             print(f"{digest[:12]}  {v['tenant']}  {v.get('label') or ''}  {v['created_at']}")
+        print(f"registry in {where}", file=sys.stderr)
     elif args.cmd == "revoke":
         try:
             print(f"revoked {reg.revoke(args.prefix)} key")
@@ -137,6 +156,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"refused: {exc}", file=sys.stderr)
             return 2
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline.cli.keys import add_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="python -m service.keys", description=__doc__.split("\n")[0]
+    )
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -101,6 +101,16 @@ def run(args: argparse.Namespace) -> int:
         get_settings.cache_clear()
         settings = get_settings()
 
+        sup.info["env"] = {  # for `geola keys --data-dir` (no secrets here)
+            "GEOLA_STORAGE_BACKEND": settings.storage_backend,
+            "GEOLA_STORAGE_DIR": str(settings.storage_dir.resolve()),
+            "GEOLA_S3_BUCKET": settings.s3_bucket,
+            **(
+                {"GEOLA_S3_ENDPOINT_URL": settings.s3_endpoint_url}
+                if settings.s3_endpoint_url
+                else {}
+            ),
+        }
         key = _ensure_key(settings, args.tenant)
 
         queues = [settings.queue_gpu, settings.queue_cpu]

@@ -59,6 +59,7 @@ class Supervisor:
     max_backoff: float = 30.0
     stable_s: float = 60.0
     state_file: Path | None = None
+    info: dict = field(default_factory=dict)  # written into the state file beside the pids
     children: list[Child] = field(default_factory=list)
 
     def add(self, name: str, start: Callable[[], Any]) -> Any:
@@ -78,6 +79,7 @@ class Supervisor:
         if self.state_file is None:
             return
         state = {
+            **self.info,
             "pid": os.getpid(),
             "children": {c.name: {"pid": c.pid, "restarts": c.restarts} for c in self.children},
         }

@@ -6,8 +6,8 @@ functions included) and fails on an import that crosses a layer the wrong way:
 - service/ never imports worker/, worker/ never imports service/;
 - core/ imports neither service/ nor worker/;
 - pipeline/ imports none of service/, worker/, core/, except the ``geola serve``
-  sub-command (pipeline/cli/serve.py), which imports the service lazily inside
-  a function, at call time.
+  and ``geola keys`` sub-commands (pipeline/cli/serve.py, keys.py), which import
+  the service lazily inside a function, at call time.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ FORBIDDEN: dict[str, set[str]] = {
     "pipeline": {"service", "worker", "core"},
 }
 #: (module, imported package) allowed when the import sits inside a function
-LAZY_ALLOWED = {("pipeline.cli.serve", "service")}
+LAZY_ALLOWED = {("pipeline.cli.serve", "service"), ("pipeline.cli.keys", "service")}
 
 
 def module_name(path: Path) -> str:

@@ -16,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "train": "Train the local-patch UDF network on synthetic patches.",
     "eval": "Run the evaluation suite (ours and peers) and write tables and plots.",
     "serve": "Start the local service stack (API, worker, and Redis/S3 if absent).",
+    "keys": "Create, list or revoke the service's API keys.",
 }
 
 
