@@ -12,8 +12,10 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from pipeline.config import ConfigError, Mode, check_resolution
 
+from .opsconfig import OpsSettings
 
-class Settings(BaseSettings):
+
+class Settings(OpsSettings, BaseSettings):
     """Every knob of the API and the worker; docs/service.md lists them with defaults.
 
     One object for both processes so the API and the worker can never disagree on

@@ -98,6 +98,17 @@ class InputFile(BaseModel):
     points: int | None = None
 
 
+class WebhookAttempt(BaseModel):
+    """One delivery attempt of a job's callback (core/webhooks.py)."""
+
+    attempt: int
+    at: str
+    state: str  # the job state the delivery announced
+    status: int | None = None  # the receiver's HTTP status; None when no answer
+    error: str | None = None
+    seconds: float = 0.0
+
+
 class JobRecord(BaseModel):
     id: str
     tenant: str
@@ -123,6 +134,9 @@ class JobRecord(BaseModel):
     cancel_requested: bool = False
     worker: str | None = None
     artifacts: list[Artifact] = Field(default_factory=list)
+    callback_url: str | None = None  # POSTed the record on every terminal state (webhooks)
+    webhooks: list[WebhookAttempt] = Field(default_factory=list)  # delivery attempts
+    expires_at: str | None = None  # the sweeper deletes the job after this (retention)
 
     @property
     def prefix(self) -> str:
@@ -178,19 +192,26 @@ class JobStore:
         the sentinel ``False`` skips the write.
         """
 
-        def run() -> JobRecord | None:
+        def run() -> tuple[JobRecord | None, bool]:
             rec = self.get(tenant, job_id)
             if rec is None:
-                return None
+                return None, False
+            before = rec.state
             out = change(rec)
             if out is False:
-                return rec
-            return self.save(out or rec)
+                return rec, False
+            saved = self.save(out or rec)
+            return saved, before not in TERMINAL and saved.state in TERMINAL
 
         if self.live is None:
-            return run()
+            return run()[0]
         with self.live.record_lock(job_id):
-            return run()
+            saved, ended = run()
+        if ended:  # the one place a job's end is seen written: webhooks, quota release
+            from .webhooks import job_ended
+
+            job_ended(self, saved)
+        return saved
 
     def delete(self, tenant: str, job_id: str) -> int:
         return self.storage.delete_prefix(job_prefix(tenant, job_id))

@@ -19,6 +19,7 @@ TASK_RECONSTRUCT = "geola.reconstruct"
 TASK_RECOVER = "geola.recover"
 TASK_TILE = "geola.tiled.tile"
 TASK_MERGE = "geola.tiled.merge"
+TASK_WEBHOOK = "geola.webhook"
 
 
 def make_celery(settings: Settings | None = None, *, include: Sequence[str] = ()) -> Celery:
@@ -52,6 +53,7 @@ def make_celery(settings: Settings | None = None, *, include: Sequence[str] = ()
             TASK_RECOVER: {"queue": settings.queue_cpu},
             TASK_TILE: {"queue": settings.queue_gpu},
             TASK_MERGE: {"queue": settings.queue_cpu},
+            TASK_WEBHOOK: {"queue": settings.queue_cpu},
         },
     )
     return app
@@ -68,3 +70,8 @@ def send_tile(app: Celery, settings: Settings, tenant: str, job_id: str, name: s
 
 def send_merge(app: Celery, settings: Settings, tenant: str, job_id: str) -> None:
     app.send_task(TASK_MERGE, args=[tenant, job_id], queue=settings.queue_cpu)
+
+
+def send_webhook(app: Celery, settings: Settings, tenant: str, job_id: str, body: str) -> None:
+    """Queue the delivery of a finished job's record (``body``, signed at each attempt)."""
+    app.send_task(TASK_WEBHOOK, args=[tenant, job_id, body], queue=settings.queue_cpu)

@@ -91,6 +91,8 @@ def service_env(tmp_path_factory, redis_url, redis_prefix, seaweed, api_keys) ->
         "GEOLA_DEVICE": "cpu",
         "GEOLA_HEARTBEAT_TTL_S": "3",
         "GEOLA_RECOVERY_INTERVAL_S": "1",
+        "GEOLA_RATE_LIMIT_RPS": "500",  # limits are tested by tests/service/test_limits.py
+        "GEOLA_RATE_LIMIT_BURST": "1000",
         "GEOLA_PROGRESS_WRITE_INTERVAL_S": "0.5",
         "GEOLA_VISIBILITY_TIMEOUT_S": "7200",
         "GEOLA_JOB_TIME_LIMIT_S": "900",

@@ -6,7 +6,9 @@ tasks with the same configuration); this module adds the worker's tasks.
 
 from __future__ import annotations
 
+from core.logging import install_celery
 from core.tasks import make_celery
 
-celery_app = make_celery(include=["worker.tasks", "worker.tiled"])
+install_celery()  # JSON logs, the request id from the task headers (core/logging.py)
+celery_app = make_celery(include=["worker.tasks", "worker.tiled", "worker.webhooks"])
 app = celery_app

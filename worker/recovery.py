@@ -89,9 +89,10 @@ def recover_from_storage(store: JobStore, live, send) -> list[str]:
 class Reaper(threading.Thread):
     """Runs :func:`recover_orphans` every ``interval`` s in the worker's main process."""
 
-    def __init__(self, make_resources, send, interval: float) -> None:
+    def __init__(self, make_resources, send, interval: float, sweeper=None) -> None:
         super().__init__(daemon=True, name="geola-reaper")
         self.make_resources, self.send, self.interval = make_resources, send, interval
+        self.sweeper = sweeper  # worker.retention.Sweeper: expired jobs, same loop
         self.stopped = threading.Event()
 
     def run(self) -> None:
@@ -101,6 +102,8 @@ class Reaper(threading.Thread):
                 if live.mark_epoch():  # Redis is new or came back empty
                     recover_from_storage(store, live, self.send)
                 recover_orphans(store, live, self.send)
+                if self.sweeper is not None:
+                    self.sweeper.maybe_run(store, live)
             except Exception:
                 log.warning("orphan recovery pass failed", exc_info=True)
             if self.stopped.wait(self.interval):

@@ -111,7 +111,9 @@ def _reaper_resources() -> tuple[JobStore, Live]:
 @worker_ready.connect
 def _start_reaper(**_kw) -> None:
     global _reaper
-    _reaper = Reaper(_reaper_resources, enqueue, _settings.recovery_interval_s)
+    from .retention import Sweeper  # expired jobs, in the same loop
+
+    _reaper = Reaper(_reaper_resources, enqueue, _settings.recovery_interval_s, Sweeper(_settings))
     _reaper.start()
 
 

@@ -8,13 +8,16 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, Security
 from fastapi.security import APIKeyHeader
 
+from core import quotas
 from core.config import Settings
 from core.jobs import JobStore
 from core.live import Live
+from core.logging import bind
 from core.storage import Storage
 from core.tasks import send_reconstruct
 
 from ..keys import KeyRegistry
+from .limits import check_rate
 
 
 @dataclass
@@ -30,6 +33,7 @@ class Services:
 
     def enqueue(self, tenant: str, job_id: str) -> None:
         self.live.track_active(job_id, tenant)
+        quotas.track(self.live, tenant, job_id)  # a concurrency slot until the job ends
         send_reconstruct(self.celery, self.settings, tenant, job_id)
 
 
@@ -52,6 +56,8 @@ def get_tenant(
             detail="missing API key (X-API-Key header)" if not key else "invalid API key",
             headers={"WWW-Authenticate": "APIKey"},
         )
+    bind(tenant=tenant)  # the request's log lines name it
+    check_rate(services, tenant)  # 429 past the tenant's requests per second
     return tenant
 
 

@@ -31,6 +31,7 @@ CODES = {
     410: "gone",
     413: "too_large",
     422: "invalid",
+    429: "too_many_requests",  # the body names the limit: rate_limited, quota_exceeded
     500: "internal",
     501: "not_implemented",
     503: "unavailable",
@@ -56,6 +57,7 @@ ERRORS: dict[int, dict] = {
     410: _doc("gone: the job of this upload was deleted"),
     413: _doc("upload too large"),
     422: _doc("invalid request, file or option"),
+    429: _doc("a rate limit or quota of your tenant: retry after Retry-After s"),
     501: _doc("not available on this storage backend"),
     503: _doc("Redis, storage or validation unavailable for now: retry after Retry-After s"),
 }
@@ -63,12 +65,14 @@ ERRORS: dict[int, dict] = {
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     """The documented error responses of a route: 401, 422, 503 always, plus ``codes``."""
-    return {c: ERRORS[c] for c in sorted({401, 422, 503, *codes})}
+    return {c: ERRORS[c] for c in sorted({401, 422, 429, 503, *codes})}
 
 
-def error(status: int, detail: str, headers: dict | None = None) -> JSONResponse:
+def error(
+    status: int, detail: str, headers: dict | None = None, *, code: str | None = None
+) -> JSONResponse:
     return JSONResponse(
-        {"error": CODES.get(status, "error"), "detail": detail},
+        {"error": code or CODES.get(status, "error"), "detail": detail},
         status_code=status,
         headers=headers,
     )
@@ -78,7 +82,9 @@ async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
     if len(detail) > 500:
         detail = detail[:500] + "..."  # never echo a huge input back
-    return error(exc.status_code, detail, getattr(exc, "headers", None))
+    return error(
+        exc.status_code, detail, getattr(exc, "headers", None), code=getattr(exc, "code", None)
+    )
 
 
 async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

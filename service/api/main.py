@@ -18,6 +18,7 @@ from ..keys import KeyRegistry
 from ..metrics import install as install_metrics
 from .deps import Services
 from .errors import install as install_errors
+from .ops import install as install_ops
 from .routes import downloads, health, jobs, uploads
 
 
@@ -58,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     mount_dashboard(app)  # GET / and its static files (service/dashboard/)
     install_metrics(app)  # GET /metrics, request timings (service/metrics.py)
+    install_ops(app, settings or get_settings())  # JSON logs, X-Request-ID, webhook secret
     return app
 
 

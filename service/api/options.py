@@ -24,6 +24,7 @@ from pydantic import BaseModel, Field, ValidationError, create_model, field_vali
 
 from core.config import Settings
 from core.jobs import MESH_FORMATS
+from core.webhooks import check_callback_url
 from pipeline.config import (
     AUTO,
     OPTIONS,
@@ -65,6 +66,11 @@ class _ServiceOptions(BaseModel):
         default=None, description="tiled job: voxel size in metres (finite, > 0) or 'auto'"
     )
     tile_meshes: bool = Field(default=False, description="tiled job: also store each tile's mesh")
+    callback_url: str | None = Field(
+        default=None,
+        description="webhook: POSTed the signed job record on every terminal state "
+        "(http or https, at most 2048 characters)",
+    )
 
     @field_validator("formats", mode="before")
     @classmethod
@@ -94,6 +100,11 @@ class _ServiceOptions(BaseModel):
     @classmethod
     def _voxel(cls, value: Any) -> Any:
         return check_voxel(value)
+
+    @field_validator("callback_url", mode="before")
+    @classmethod
+    def _callback(cls, value: Any) -> Any:
+        return check_callback_url(value)
 
 
 def _public_fields() -> dict[str, Any]:
@@ -162,6 +173,7 @@ def job_options(settings: Settings, options: BaseModel) -> dict[str, Any]:
         "tags": list(options.tags),
         "voxel": options.voxel,
         "tile_meshes": bool(options.tile_meshes),
+        "callback_url": options.callback_url,
     }
 
 

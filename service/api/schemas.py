@@ -6,7 +6,8 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-from core.jobs import JobRecord, JobState
+from core.jobs import JobRecord, JobState, WebhookAttempt
+from core.webhooks import public_record
 
 from .options import JobOptions, MeshFormat
 
@@ -61,22 +62,20 @@ class JobPublic(BaseModel):
     cancel_requested: bool
     artifacts: list[ArtifactPublic]
 
+    callback_url: str | None = Field(
+        default=None, description="the webhook URL given at submission (POSTed at every end)"
+    )
+    webhooks: list[WebhookAttempt] = Field(
+        default_factory=list,
+        description="delivery attempts of the webhook: attempt, at, state, status, error, seconds",
+    )
+    expires_at: str | None = Field(
+        default=None, description="when the job, its input and outputs are deleted (retention)"
+    )
+
     @classmethod
     def of(cls, rec: JobRecord, *, live: dict | None = None, base: str = "") -> JobPublic:
-        data = rec.model_dump(exclude={"tenant", "worker"})
-        data["input"] = InputPublic(**rec.input.model_dump())
-        data["gt"] = InputPublic(**rec.gt.model_dump()) if rec.gt else None
-        arts = []
-        for a in rec.artifacts:
-            url = None
-            if "/" in a.name:  # a tiled job's per-tile outputs
-                url = f"{base}/v1/jobs/{rec.id}/artifacts/{a.name}"
-            elif a.kind == "mesh":
-                url = f"{base}/v1/jobs/{rec.id}/mesh?format={a.name.rsplit('.', 1)[-1]}"
-            elif a.kind == "report":
-                url = f"{base}/v1/jobs/{rec.id}/report"
-            arts.append(ArtifactPublic(name=a.name, kind=a.kind, bytes=a.bytes, url=url))
-        data["artifacts"] = arts
+        data = public_record(rec, base=base)
         if live and rec.state == JobState.RUNNING:
             data["stage"] = live.get("stage", data["stage"])
             data["progress"] = round(100.0 * float(live.get("progress", 0.0)), 1)

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from fastapi import HTTPException
 
-from core.jobs import HAS_OUTPUTS, InputFile, JobRecord
+from core.config import Settings, get_settings
+from core.jobs import HAS_OUTPUTS, InputFile, JobRecord, now_iso
 
 from ..deps import Services
 from ..options import PUBLIC
@@ -21,8 +22,17 @@ def safe_filename(name: str, *, default: str = "scan") -> str:
 
 
 def new_record(
-    tenant: str, job_id: str, opts: dict, inp: InputFile, gt: InputFile | None, timings: dict
+    tenant: str,
+    job_id: str,
+    opts: dict,
+    inp: InputFile,
+    gt: InputFile | None,
+    timings: dict,
+    *,
+    settings: Settings | None = None,
 ) -> JobRecord:
+    settings = settings or get_settings()
+    created = now_iso()
     return JobRecord(
         id=job_id,
         tenant=tenant,
@@ -39,6 +49,9 @@ def new_record(
         gt=gt,
         timings=timings,
         stage="queued",
+        callback_url=opts.get("callback_url"),
+        created_at=created,
+        expires_at=settings.expires_at(tenant, created),
     )
 
 

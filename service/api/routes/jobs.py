@@ -16,6 +16,7 @@ from core.tempdir import process_dir
 
 from ...upload import BadUpload, UploadTooLarge, parse_multipart
 from ...validation import InvalidUpload, ValidationBusy, validate_mesh, validate_upload
+from .. import limits
 from ..deps import Services, ServicesDep, TenantDep
 from ..errors import RETRY_AFTER_S, responses
 from ..options import MeshFormat, form_schema, from_form, job_options
@@ -81,6 +82,8 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
         raise HTTPException(
             413, f"upload of {declared} bytes exceeds the limit of {s.max_upload_bytes}"
         )
+    incoming = int(declared) if declared and declared.isdigit() else 0
+    await run_in_threadpool(limits.check_submit, services, tenant, incoming)  # 429: quotas
     try:
         form = await parse_multipart(
             request.headers.get("content-type", ""),
@@ -115,6 +118,8 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
         except ValidationBusy as exc:
             raise HTTPException(503, str(exc), headers={"Retry-After": "5"}) from None
         validated = time.perf_counter() - t1
+        submitted = scan.size + (gt_file.size if gt_file is not None else 0)
+        limits.check_bytes(services, tenant, submitted)  # the real size (chunked bodies)
         job_id = new_job_id()
         prefix = f"jobs/{tenant}/{job_id}/"
         t2 = time.perf_counter()
@@ -134,8 +139,9 @@ async def create_job(request: Request, services: ServicesDep, tenant: TenantDep)
     finally:
         form.cleanup()
     timings = {"upload": round(received + stored, 4), "validate": round(validated, 4)}
-    rec = new_record(tenant, job_id, opts, inp, gt, timings)
+    rec = new_record(tenant, job_id, opts, inp, gt, timings, settings=s)
     await run_in_threadpool(_save_and_enqueue, services, rec)
+    limits.count_bytes(services, tenant, submitted)
     return JSONResponse(
         public(services, rec).model_dump(),
         status_code=202,
@@ -325,6 +331,7 @@ def delete_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> Respons
 )
 def retry_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
     get_record(services, tenant, job_id)
+    limits.check_concurrent(services, tenant)
     try:
         rec = services.store.update(tenant, job_id, lifecycle.retry)
     except TransitionRefused as exc:  # refused: nothing changed, a pending cancel included

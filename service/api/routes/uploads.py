@@ -17,6 +17,7 @@ from core.storage import NotFound
 from core.tempdir import process_dir
 
 from ...validation import InvalidUpload, ValidationBusy, validate_upload
+from .. import limits
 from ..deps import Services, ServicesDep, TenantDep
 from ..errors import responses
 from ..options import job_options
@@ -54,6 +55,7 @@ def create_upload(body: UploadCreate, services: ServicesDep, tenant: TenantDep) 
             413, f"upload of {body.size} bytes exceeds the limit of {s.max_upload_bytes}"
         )
     opts = job_options(s, body)
+    limits.check_submit(services, tenant, body.size)  # 429: quotas
     part = max(s.upload_part_bytes, S3_MIN_PART, math.ceil(body.size / S3_MAX_PARTS))
     n_parts = max(1, math.ceil(body.size / part))
     upload_id = new_job_id()
@@ -111,6 +113,7 @@ def _complete(services: Services, tenant: str, upload_id: str) -> JSONResponse:
             return JSONResponse(public(services, rec).model_dump(), status_code=200)
         if up["state"] == "rejected":
             raise HTTPException(up.get("status", 422), up["error"])
+        limits.check_concurrent(services, tenant)
         status, error = _finish(services, tenant, up)
         if error:
             up.update(state="rejected", error=error, status=status)
@@ -159,7 +162,8 @@ def _finish(services: Services, tenant: str, up: dict) -> tuple[int, str | None]
         "upload": round(time.time() - up["started"] - validated, 4),
         "validate": round(validated, 4),
     }
-    rec = new_record(tenant, up["id"], up["options"], inp, None, timings)
+    rec = new_record(tenant, up["id"], up["options"], inp, None, timings, settings=s)
     services.store.save(rec)
     services.enqueue(tenant, rec.id)
+    limits.count_bytes(services, tenant, size)
     return 202, None
