@@ -137,6 +137,7 @@ class JobRecord(BaseModel):
     callback_url: str | None = None  # POSTed the record on every terminal state (webhooks)
     webhooks: list[WebhookAttempt] = Field(default_factory=list)  # delivery attempts
     expires_at: str | None = None  # the sweeper deletes the job after this (retention)
+    request_id: str | None = None  # X-Request-ID of the request that created it (logs)
 
     @property
     def prefix(self) -> str:

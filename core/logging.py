@@ -38,6 +38,13 @@ def bind(**fields) -> None:
         ctx.update({k: v for k, v in fields.items() if v is not None})
 
 
+def adopt_request_id(request_id: str | None) -> None:
+    """Name ``request_id`` (a job record's) when the open context has none: a task sent
+    again by the reaper or the recovery carries no header."""
+    if request_id and not (_ctx.get() or {}).get("request_id"):
+        bind(request_id=request_id)
+
+
 @contextmanager
 def context(**fields):
     token = _ctx.set({k: v for k, v in fields.items() if v is not None})

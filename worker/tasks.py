@@ -13,6 +13,7 @@ from core.config import get_settings
 from core.jobs import JobStore
 from core.lifecycle import Event, TransitionRefused, apply
 from core.live import Live
+from core.logging import adopt_request_id
 from core.storage import TransientStorageError, make_storage
 from core.tasks import TASK_RECONSTRUCT, TASK_RECOVER, send_reconstruct
 from core.tempdir import sweep
@@ -50,6 +51,7 @@ def reconstruct_job(self, tenant: str, job_id: str) -> str:
     """Run one job (idempotent: outputs are keyed by the job id; a finished job is skipped)."""
     store, live = resources()
     rec = store.get(tenant, job_id)
+    adopt_request_id(rec.request_id if rec is not None else None)  # a re-sent task has no header
     if rec is not None and rec.options.get("voxel") is not None:
         from .tiled import start_tiled  # tiles fan out as their own tasks
 

@@ -72,6 +72,9 @@ class JobPublic(BaseModel):
     expires_at: str | None = Field(
         default=None, description="when the job, its input and outputs are deleted (retention)"
     )
+    request_id: str | None = Field(
+        default=None, description="X-Request-ID of the request that created the job"
+    )
 
     @classmethod
     def of(cls, rec: JobRecord, *, live: dict | None = None, base: str = "") -> JobPublic:

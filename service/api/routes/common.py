@@ -9,6 +9,7 @@ from fastapi import HTTPException
 
 from core.config import Settings, get_settings
 from core.jobs import HAS_OUTPUTS, InputFile, JobRecord, now_iso
+from core.logging import current
 
 from ..deps import Services
 from ..options import PUBLIC
@@ -52,6 +53,7 @@ def new_record(
         callback_url=opts.get("callback_url"),
         created_at=created,
         expires_at=settings.expires_at(tenant, created),
+        request_id=current().get("request_id"),
     )
 
 
