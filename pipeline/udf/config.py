@@ -67,6 +67,7 @@ class TrainConfig:
     )
     device: str = "auto"
     name: str = "losf-small"
+    init_weights: str | None = None  # fine-tune: start from these weights (path, repo-relative ok)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -31,12 +31,41 @@ rotation (SO(3), from scipy) of the query and its patch.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-FAMILIES: tuple[str, ...] = ("smooth", "sharp", "boundary", "two_sheet")
+SHEET_FAMILIES: tuple[str, ...] = ("smooth", "sharp", "boundary", "two_sheet")
+#: scanned (ray-cast) scenes, and the sheet families under heavy noise
+LIDAR_FAMILIES: tuple[str, ...] = ("scan_lines", "thin", "ground_object", "noisy_sheets")
+FAMILIES: tuple[str, ...] = SHEET_FAMILIES + LIDAR_FAMILIES
+#: the training mixture of ``weights/losf_lidar.config.json``: the old families at 65 %, the new at 35 %
+LIDAR_MIX: dict[str, float] = {
+    "smooth": 0.195,
+    "sharp": 0.195,
+    "boundary": 0.13,
+    "two_sheet": 0.13,
+    "scan_lines": 0.09,
+    "thin": 0.09,
+    "ground_object": 0.09,
+    "noisy_sheets": 0.08,
+}
 SHARP_KINDS: tuple[str, ...] = ("crease", "cone", "corner", "saddle")
+
+
+#: the simulated scanner of the LiDAR families (lengths in units of r)
+SCAN_DEFAULTS: dict[str, Any] = {
+    "n_in": (16.0, 1000.0),  # log-uniform points per pi r^2 of surface facing the sensor
+    "ratio": (3.0, 10.0),  # spacing across scan lines / along them
+    "range": (4.0, 40.0),  # log-uniform sensor distance: density and noise vary within a patch
+    "rings_p": 0.5,  # spinning about the ground normal (rings), else a line scanner
+    "two_views_p": 0.35,  # a second scan from elsewhere (overlapping strips, both sides)
+    "noise_p": 0.6,  # range noise along the rays, sigma ~ U(0, noise_max) r at the centre's range
+    "noise_max": 0.35,
+    "hole_p": 0.3,  # an occlusion hole: no returns in a ball of radius U(hole_r) r near the centre
+    "hole_r": (0.15, 0.5),
+}
 
 
 @dataclass
@@ -59,6 +88,8 @@ class SyntheticConfig:
     centroid_pad_p: float = 0.5  # centroid (else duplicate) padding when < K neighbours
     min_points: int = 8  # fewer neighbours: the pipeline drops the query
     queries_per_surface: int = 4
+    heavy_noise: tuple[float, float] = (0.1, 0.35)  # ``noisy_sheets``: sigma ~ U(lo, hi) r
+    scan: dict[str, Any] = field(default_factory=lambda: dict(SCAN_DEFAULTS))  # scanned families
 
 
 @dataclass
@@ -438,15 +469,24 @@ def _generate_family(
     n_surf = max(1, -(-n_patches // m))
     fam = FAMILIES.index(name)
     parts = []
+    if name in LIDAR_FAMILIES[:3]:
+        for s0 in range(0, n_surf, 32):
+            parts.append(_lidar_patches(name, min(32, n_surf - s0), fam, rng, cfg))
+        return PatchSet.concat(parts)
     block = 128
     for s0 in range(0, n_surf, block):
         nb = min(block, n_surf - s0)
-        groups, centre = _make_sheets(name, nb, rng, cfg)
+        base = name
+        if name == "noisy_sheets":  # the sheet geometry of one family, heavy noise
+            base = SHEET_FAMILIES[rng.integers(0, len(SHEET_FAMILIES))]
+        groups, centre = _make_sheets(base, nb, rng, cfg)
         qs = _sample_queries(centre, rng, cfg, m)  # (nb, m, 3)
         n_in = np.exp(rng.uniform(*np.log(cfg.n_in), nb))
         sigma = np.where(
             rng.random(nb) < cfg.noise_p, rng.uniform(cfg.noise_min, cfg.noise_max, nb), 0.0
         )
+        if name == "noisy_sheets":
+            sigma = rng.uniform(*cfg.heavy_noise, nb)
         for idx, sheets in groups:
             if idx.size == 0:
                 continue
@@ -477,13 +517,31 @@ def _patches_for(
     rng: np.random.Generator,
     cfg: SyntheticConfig,
 ) -> PatchSet:
-    n, m, _ = qs.shape
-    r, k = cfg.r, cfg.k
+    r = cfg.r
     area_ratio = (sheets.radius / r) ** 2
     n_cand = int(np.ceil(cfg.n_in[1] * area_ratio * 1.2))
     pts, keep = _sample_points(sheets, rng, n_in, cfg, n_cand)
     pts = pts + rng.normal(size=pts.shape) * (sigma * r)[:, None, None]
     udf = surface_distance(sheets, qs, r)  # (n, m)
+    return _assemble(pts, keep, qs, udf, sigma, fam, rng, cfg)
+
+
+def _assemble(
+    pts: np.ndarray,
+    keep: np.ndarray,
+    qs: np.ndarray,
+    udf: np.ndarray,
+    sigma: np.ndarray,
+    fam: int,
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+) -> PatchSet:
+    """Patches from (already noisy) points (n, c, 3) with a mask, queries (n, m, 3) and their UDFs.
+
+    The points within r of each query, resampled to K, outliers, a uniform rotation;
+    queries seeing fewer than ``min_points`` are dropped.
+    """
+    r, k = cfg.r, cfg.k
     d2 = ((pts[:, None, :, :] - qs[:, :, None, :]) ** 2).sum(-1)  # (n, m, c)
     inball = (d2 <= r * r) & keep[:, None, :]
     cnt = inball.sum(-1)
@@ -556,3 +614,308 @@ def heldout_config(family: str) -> tuple[str, SyntheticConfig]:
     if family not in FAMILIES:
         raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES + ('noisy',)}")
     return family, clean
+
+
+# ----------------------------------------------------------------------------- LiDAR-like scenes
+# Scenes of planes, rectangles, tubes and a quadric in a local frame (z up for
+# the ground), sampled by casting the rays of a simulated scanner (rows of
+# azimuth steps, the rows ``ratio`` times farther apart than the steps along
+# them), so that scan lines, rings, range-dependent density, grazing angles and
+# the shadows of objects come from the geometry. Every primitive has a closed-form
+# distance (the quadric uses :func:`surface_distance`), so the ground truth is exact.
+
+
+class _Rect:
+    """Axis-aligned rectangle, a degenerate box ``lo <= x <= hi`` (``lo[axis] == hi[axis]``)."""
+
+    def __init__(self, lo, hi) -> None:
+        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
+        self.axis = int(np.argmin(self.hi - self.lo))
+
+    def dist(self, q: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(q - np.clip(q, self.lo, self.hi), axis=-1)
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        a = self.axis
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (self.lo[a] - o[a]) / d[:, a]
+        p = o + t[:, None] * d
+        ok = np.all((p >= self.lo - 1e-12) & (p <= self.hi + 1e-12), axis=1) & (t > 0)
+        return np.where(ok, t, np.inf)
+
+
+class _Tube:
+    """Open cylinder of radius ``rho`` around the axis ``a + t u``, ``t0 <= t <= t1``."""
+
+    def __init__(self, a, u, rho: float, t0: float, t1: float) -> None:
+        self.a, self.u = np.asarray(a, float), np.asarray(u, float) / np.linalg.norm(u)
+        self.rho, self.t0, self.t1 = rho, t0, t1
+
+    def dist(self, q: np.ndarray) -> np.ndarray:
+        w = q - self.a
+        t = w @ self.u
+        perp = np.linalg.norm(w - t[..., None] * self.u, axis=-1)
+        dt = np.maximum(np.maximum(self.t0 - t, t - self.t1), 0.0)
+        return np.hypot(perp - self.rho, dt)
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        u = self.u
+        w = o - self.a
+        dp = d - (d @ u)[:, None] * u
+        wp = w - (w @ u) * u
+        qa, qb, qc = (dp * dp).sum(1), 2 * dp @ wp, wp @ wp - self.rho**2
+        disc = qb * qb - 4 * qa * qc
+        best = np.full(len(d), np.inf)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sq = np.sqrt(np.maximum(disc, 0))
+            for sgn in (1.0, -1.0):  # the far root first, so the near one wins
+                t = (-qb - sgn * sq) / (2 * qa)
+                ax = w @ u + t * (d @ u)
+                ok = (disc >= 0) & (t > 0) & (ax >= self.t0) & (ax <= self.t1)
+                best = np.where(ok & (t < best), t, best)
+        return best
+
+
+class _HoledPlane:
+    """The plane z = 0 within ``|x|, |y| <= ext`` without the disc of radius ``rho`` around (cx, cy)."""
+
+    def __init__(self, cx: float, cy: float, rho: float, ext: float) -> None:
+        self.c, self.rho, self.ext = np.array([cx, cy]), rho, ext
+
+    def dist(self, q: np.ndarray) -> np.ndarray:  # queries within ext - r of the origin
+        perp = np.linalg.norm(q[..., :2] - self.c, axis=-1)
+        return np.where(perp >= self.rho, np.abs(q[..., 2]), np.hypot(self.rho - perp, q[..., 2]))
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -o[2] / d[:, 2]
+        p = o[:2] + t[:, None] * d[:, :2]
+        ok = (t > 0) & np.all(np.abs(p) <= self.ext, 1)
+        ok &= np.linalg.norm(p - self.c, axis=1) >= self.rho
+        return np.where(ok, t, np.inf)
+
+
+class _Quadric:
+    """``z = (k1 x^2 + k2 y^2) / 2`` over the disc of radius ``radius``."""
+
+    def __init__(self, k1: float, k2: float, radius: float, r: float) -> None:
+        self.k1, self.k2, self.radius, self.r = k1, k2, radius, r
+
+    def dist(self, q: np.ndarray) -> np.ndarray:
+        sh = _Sheets(
+            ["quadric"],
+            np.array([[[self.k1, self.k2, 0.0]]]),
+            np.eye(3)[None, None],
+            np.zeros((1, 1, 3)),
+            self.radius,
+            np.zeros((1, 1, 5)),
+        )
+        return surface_distance(sh, q.reshape(1, -1, 3), self.r).reshape(q.shape[:-1])
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        k1, k2 = self.k1, self.k2
+        qa = 0.5 * (k1 * d[:, 0] ** 2 + k2 * d[:, 1] ** 2)
+        qb = k1 * o[0] * d[:, 0] + k2 * o[1] * d[:, 1] - d[:, 2]
+        qc = 0.5 * (k1 * o[0] ** 2 + k2 * o[1] ** 2) - o[2]
+        best = np.full(len(d), np.inf)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lin = np.abs(qa) < 1e-12
+            disc = qb * qb - 4 * qa * qc
+            sq = np.sqrt(np.maximum(disc, 0))
+            roots = [(-qb - sq) / (2 * qa), (-qb + sq) / (2 * qa), -qc / qb]
+            for i, t in enumerate(roots):
+                valid = lin if i == 2 else (~lin & (disc >= 0))
+                p = o[:2] + t[:, None] * d[:, :2]
+                ok = valid & (t > 0) & ((p**2).sum(1) <= self.radius**2)
+                best = np.where(ok & (t < best), t, best)
+        return best
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _scan(
+    prims: list,
+    sensor: np.ndarray,
+    centre: np.ndarray,
+    axis: np.ndarray,
+    s: float,
+    ratio: float,
+    r: float,
+    rng: np.random.Generator,
+    max_rays: int = 20_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """First hits (h, 3) and ranges (h,) of a scanner at ``sensor`` spinning about ``axis``.
+
+    Rows of constant elevation about ``axis`` (rings on a plane normal to it),
+    spaced ``ratio * s`` at the range of ``centre``; along a row, azimuth steps
+    of ``s`` there. Only the rays towards the 2.3 r ball around ``centre``.
+    """
+    f = centre - sensor
+    dist = np.linalg.norm(f)
+    f = f / dist
+    e1 = _unit(f - (f @ axis) * axis)
+    e2 = np.cross(axis, e1)
+    th_c = np.arcsin(np.clip(f @ axis, -1, 1))
+    alpha = min(np.arcsin(min(1.0, 2.3 * r / dist)), np.pi / 2)
+    d_th = ratio * s / dist
+    d_ph = s / (dist * max(np.cos(th_c), 1e-3))
+    cos_edge = max(np.cos(min(abs(th_c) + alpha, np.pi / 2 - 1e-3)), 1e-3)
+    ph_half = min(np.pi, alpha / cos_edge)
+    n_rays = (2 * alpha / d_th) * (2 * ph_half / d_ph)
+    if n_rays > max_rays:  # too dense for the budget: coarser, same ratio
+        grow = np.sqrt(n_rays / max_rays)
+        d_th, d_ph = d_th * grow, d_ph * grow
+    th = th_c + (np.arange(-np.ceil(alpha / d_th), np.ceil(alpha / d_th) + 1) + rng.random()) * d_th
+    ph = (np.arange(-np.ceil(ph_half / d_ph), np.ceil(ph_half / d_ph) + 1) + rng.random()) * d_ph
+    th = th[np.abs(th) < np.pi / 2]
+    tt, pp = np.meshgrid(th, ph, indexing="ij")
+    tt, pp = tt.ravel(), pp.ravel()
+    dirs = (
+        (np.cos(tt) * np.cos(pp))[:, None] * e1
+        + (np.cos(tt) * np.sin(pp))[:, None] * e2
+        + np.sin(tt)[:, None] * axis
+    )
+    t = np.min([p.hit(sensor, dirs) for p in prims], axis=0)
+    ok = np.isfinite(t)
+    return sensor + t[ok, None] * dirs[ok], t[ok]
+
+
+def _view(
+    rng: np.random.Generator, elev: tuple[float, float], az: tuple[float, float]
+) -> np.ndarray:
+    """Unit vector from the scene towards a sensor, elevation and azimuth in degrees."""
+    e, a = np.radians(rng.uniform(*elev)), np.radians(rng.uniform(*az))
+    return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
+def _lidar_scene(
+    name: str, s: float, rng: np.random.Generator, r: float
+) -> tuple[list, np.ndarray, tuple, tuple, bool]:
+    """Primitives, scene centre, sensor elevation and azimuth ranges (deg), whether z is 'up'.
+
+    ``s`` is the along-line spacing: thin parts are 1-3 spacings across.
+    """
+    big = 8 * r
+    up = True
+    elev, az = (3.0, 75.0), (0.0, 360.0)
+    if name == "scan_lines":
+        if rng.random() < 0.6:
+            prims = [_Rect([-big, -big, 0], [big, big, 0])]
+        else:  # curved: car bodies, terrain, tree trunks seen closely
+            k = rng.uniform(-20, 20, 2)
+            prims = [_Quadric(k[0], k[1], 3 * r, r)]
+        centre = np.zeros(3)
+    elif name == "thin":
+        rho = max(rng.uniform(0.5, 1.5) * s, 0.01 * r)
+        kind = rng.integers(0, 4)
+        ground = [_HoledPlane(0, 0, 0, big)]
+        if kind == 0:  # pole or wire alone, any direction
+            prims, centre, up = (
+                [_Tube([0, 0, 0], rng.normal(size=3), rho, -big, big)],
+                np.zeros(3),
+                False,
+            )
+            elev = (-90.0, 90.0)
+        elif kind == 1:  # pipe or wire above the ground
+            h = rho + rng.uniform(0.05, 1.2) * r
+            prims = ground + [_Tube([0, 0, h], [1, 0, 0], rho, -big, big)]
+            centre = np.array([0, 0, h * rng.uniform(0.3, 1.0)])
+        elif kind == 2:  # pole standing on the ground
+            prims = [_HoledPlane(0, 0, rho, big), _Tube([0, 0, 0], [0, 0, 1], rho, 0, big)]
+            centre = np.array([rho, 0, rng.uniform(0, 0.8) * r])
+        else:  # railing: two bars, the lower 0.3-0.8 r below, ground in reach or not
+            h = rng.uniform(0.3, 1.5) * r
+            h2 = h - rng.uniform(0.3, 0.8) * r
+            prims = [_Tube([0, 0, h], [1, 0, 0], rho, -big, big)]
+            if h2 > rho:
+                prims.append(_Tube([0, 0, h2], [1, 0, 0], rho * rng.uniform(0.7, 1.0), -big, big))
+            prims += ground
+            centre = np.array([0, 0, 0.5 * (h + max(h2, 0))])
+    elif name == "ground_object":
+        kind = rng.integers(0, 3)
+        hgt = rng.uniform(0.3, 3.0) * r
+        z0 = rng.uniform(0, min(hgt, 0.8 * r))
+        if kind == 0:  # box edge: footprint x >= 0
+            prims = [
+                _Rect([-big, -big, 0], [0, big, 0]),
+                _Rect([0, -big, 0], [0, big, hgt]),
+                _Rect([0, -big, hgt], [big, big, hgt]),
+            ]
+            az = (100.0, 260.0)
+        elif kind == 1:  # box corner: footprint x, y >= 0
+            prims = [
+                _Rect([-big, -big, 0], [0, big, 0]),
+                _Rect([0, -big, 0], [big, 0, 0]),
+                _Rect([0, 0, 0], [0, big, hgt]),
+                _Rect([0, 0, 0], [big, 0, hgt]),
+                _Rect([0, 0, hgt], [big, big, hgt]),
+            ]
+            az = (100.0, 350.0)
+        else:  # a wide cylinder (tank, pillar, trunk) standing on the ground, touching x = 0
+            rho = rng.uniform(0.3, 3.0) * r
+            prims = [_HoledPlane(rho, 0, rho, big), _Tube([rho, 0, 0], [0, 0, 1], rho, 0, big)]
+            az = (100.0, 260.0)
+            z0 = rng.uniform(0, 0.8) * r
+        centre = np.array([0, 0, z0])
+    else:
+        raise ValueError(f"unknown LiDAR family {name!r}")
+    return prims, centre, elev, az, up
+
+
+def _lidar_patches(
+    name: str, n_surf: int, fam: int, rng: np.random.Generator, cfg: SyntheticConfig
+) -> PatchSet:
+    """Patches of one scanned family: 1-2 scanners, range noise, occlusion holes, exact UDF."""
+    r, m = cfg.r, cfg.queries_per_surface
+    sc = cfg.scan
+    pts_l, qs_l, udf_l, sig_l = [], [], [], []
+    for _ in range(n_surf):
+        n_in = np.exp(rng.uniform(*np.log(sc["n_in"])))
+        ratio = rng.uniform(*sc["ratio"])
+        s = r * np.sqrt(np.pi / (n_in * ratio))  # along-line spacing: n_in points in pi r^2
+        prims, centre, elev, az, up = _lidar_scene(name, s, rng, r)
+        noisy = rng.random() < sc["noise_p"]
+        sigma = rng.uniform(0, sc["noise_max"]) * r if noisy else 0.0
+        views = 2 if rng.random() < sc["two_views_p"] else 1
+        hits = []
+        for _v in range(views):
+            dist = r * np.exp(rng.uniform(*np.log(sc["range"])))
+            sensor = centre + dist * _view(rng, elev, az)
+            if up and rng.random() < sc["rings_p"]:
+                axis = np.array([0.0, 0.0, 1.0])  # spinning LiDAR: rings on the ground
+            else:  # a line scanner: axis across the view
+                f = _unit(centre - sensor)
+                axis = _unit(np.cross(f, rng.normal(size=3)))
+            p, rng_t = _scan(
+                prims,
+                sensor,
+                centre,
+                axis,
+                s * (1 if _v == 0 else rng.uniform(0.7, 1.5)),
+                ratio,
+                r,
+                rng,
+            )
+            # range noise along the ray, growing with the range (sigma at the centre's range)
+            ray = (p - sensor) / np.maximum(rng_t, 1e-12)[:, None]
+            p = p + ray * (rng.normal(size=len(p)) * sigma * rng_t / dist)[:, None]
+            hits.append(p)
+        p = np.concatenate(hits) if hits else np.zeros((0, 3))
+        if rng.random() < sc["hole_p"]:  # occlusion: a disc of the surface with no returns
+            hc = centre + rng.uniform(-0.5, 0.5, 3) * r
+            p = p[np.linalg.norm(p - hc, axis=1) > rng.uniform(*sc["hole_r"]) * r]
+        q = _sample_queries(centre[None], rng, cfg, m)[0]
+        u = np.min([pr.dist(q) for pr in prims], axis=0)
+        pts_l.append(p)
+        qs_l.append(q)
+        udf_l.append(u)
+        sig_l.append(sigma / r)
+    c = max(1, max(len(p) for p in pts_l))
+    pts = np.zeros((n_surf, c, 3))
+    keep = np.zeros((n_surf, c), bool)
+    for i, p in enumerate(pts_l):
+        pts[i, : len(p)] = p
+        keep[i, : len(p)] = True
+    return _assemble(pts, keep, np.stack(qs_l), np.stack(udf_l), np.array(sig_l), fam, rng, cfg)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..device import resolve_device
-from .checkpoint import save_weights
+from .checkpoint import load_weights, save_weights
 from .config import TrainConfig
 from .model import LocalUDFNet, count_params, flops_per_query, normalise_patches
 from .synthetic import PatchSet, SyntheticConfig, generate
@@ -160,6 +160,13 @@ def train(
         elapsed0 = float(ck.get("elapsed", 0.0))
         gen.manual_seed(config.seed + step)
         log(f"resumed from {last} at step {step}")
+    elif config.init_weights:
+        init = _resolve_init(config.init_weights)
+        src, _info = load_weights(init)
+        if src.config != config.model:
+            raise ValueError(f"init_weights {init}: model {src.config} != config {config.model}")
+        model.load_state_dict(src.state_dict())
+        log(f"fine-tuning from {init}")
     (out / "config.json").write_text(
         json.dumps({**config.to_dict(), "synthetic": _synth_dict(synth)}, indent=2) + "\n"
     )
@@ -241,6 +248,14 @@ def train(
         if progress is not None:
             progress(step, stats)
     return {"step": step, "loss": running, "val_mae_r": best, "seconds": elapsed()}
+
+
+def _resolve_init(path: str) -> Path:
+    """``init_weights`` as given, else relative to the repository root."""
+    p = Path(path)
+    if p.is_file() or p.is_absolute():
+        return p
+    return Path(__file__).resolve().parents[2] / p
 
 
 def _pool_target(cfg: TrainConfig, step: int) -> int:
