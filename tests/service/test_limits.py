@@ -29,7 +29,7 @@ TENANTS = {
 @pytest.fixture(scope="module")
 def limited(service_env, tmp_path_factory):
     """(url, {tenant: httpx client}, env, api log path)."""
-    from service.stack import free_port, start_api, stop
+    from service.stack import free_port, start_api, stop, wait_until
 
     tag = secrets.token_hex(3)
     keys = {t: f"gk_lim_{t}_{secrets.token_hex(6)}" for t in TENANTS}
@@ -48,13 +48,7 @@ def limited(service_env, tmp_path_factory):
     log = tmp_path_factory.mktemp("api-limits") / "api.log"
     proc = start_api(env, port=port, log=log)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/healthz", timeout=2).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.2)
+    wait_until(lambda: _healthy(url), timeout=30, what="API (limits)", proc=proc)
     clients = {
         t: httpx.Client(base_url=url, headers={"X-API-Key": k}, timeout=60) for t, k in keys.items()
     }
@@ -62,6 +56,13 @@ def limited(service_env, tmp_path_factory):
     for c in clients.values():
         c.close()
     stop(proc, grace=10)
+
+
+def _healthy(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
 
 
 def _too_many(r: httpx.Response, code: str) -> int:
