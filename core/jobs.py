@@ -177,12 +177,61 @@ class JobStore:
 
     def save(self, record: JobRecord) -> JobRecord:
         record.updated_at = now_iso()
+        raw = record.model_dump_json(indent=1)
         self.storage.put_bytes(
-            self.key(record.tenant, record.id),
-            record.model_dump_json(indent=1).encode(),
-            content_type="application/json",
+            self.key(record.tenant, record.id), raw.encode(), content_type="application/json"
         )
+        self._mirror(record.tenant, record.id, None if record.state in TERMINAL else raw)
         return record
+
+    #: seconds a cached record of an unfinished job serves polls (bounds staleness if a
+    #: cache write was lost while Redis was unreachable)
+    CACHE_TTL_S = 30
+
+    #: after a failed Redis call the copies are left alone this long (a client's retries
+    #: against a dead Redis take seconds; polls then read storage at its own speed)
+    REDIS_BACKOFF_S = 5.0
+    _redis_down_until = 0.0
+
+    def _redis(self, call, *args, **kw):
+        """``call(*args)`` on Redis, or None while Redis has just failed."""
+        if self.live is None or time.monotonic() < self._redis_down_until:
+            return None
+        try:
+            return call(*args, **kw)
+        except Exception:  # Redis down: storage stays the truth
+            self._redis_down_until = time.monotonic() + self.REDIS_BACKOFF_S
+            return None
+
+    def _mirror(self, tenant: str, job_id: str, raw: str | None) -> None:
+        """Copy an unfinished job's record to Redis; ``raw=None`` drops the copy."""
+        if self.live is None:
+            return
+        if raw is None:  # rare (a job's end, a delete) and it matters: always tried
+            try:
+                self.live.drop_record(tenant, job_id)
+            except Exception:
+                pass  # the copy expires within CACHE_TTL_S
+        else:
+            self._redis(self.live.cache_record, tenant, job_id, raw, ttl=self.CACHE_TTL_S)
+
+    def get_for_poll(self, tenant: str, job_id: str) -> JobRecord | None:
+        """:meth:`get`, served from the Redis copy while the job is unfinished.
+
+        The storage record stays the truth: a finished job is always read from it
+        (its copy is dropped when the end is written), and so is a job with no copy
+        (then copied for the next polls). The copy's key holds the tenant."""
+        if not valid_job_id(job_id) or self.live is None:
+            return self.get(tenant, job_id)
+        raw = self._redis(self.live.cached_record, tenant, job_id)
+        if raw:
+            rec = JobRecord.model_validate_json(raw)
+            if rec.tenant == tenant and rec.state not in TERMINAL:
+                return rec
+        rec = self.get(tenant, job_id)
+        if rec is not None and rec.state not in TERMINAL:
+            self._mirror(tenant, job_id, rec.model_dump_json(indent=1))
+        return rec
 
     def update(
         self, tenant: str, job_id: str, change: Callable[[JobRecord], JobRecord | None]
@@ -215,7 +264,9 @@ class JobStore:
         return saved
 
     def delete(self, tenant: str, job_id: str) -> int:
-        return self.storage.delete_prefix(job_prefix(tenant, job_id))
+        n = self.storage.delete_prefix(job_prefix(tenant, job_id))
+        self._mirror(tenant, job_id, None)
+        return n
 
     def iter_ids(self, tenant: str, *, after: str | None = None) -> Iterator[str]:
         for name in self.storage.list_dirs(f"jobs/{check_tenant(tenant)}/", start_after=after):

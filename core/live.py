@@ -42,6 +42,19 @@ class Live:
     def clear_progress(self, job_id: str) -> None:
         self.r.delete(f"{self.p}progress:{job_id}")
 
+    # cached records of unfinished jobs (status polls without a storage read) --
+    def _rec_key(self, tenant: str, job_id: str) -> str:
+        return f"{self.p}rec:{tenant}:{job_id}"  # the tenant in the key: no cross-tenant hit
+
+    def cache_record(self, tenant: str, job_id: str, raw: str, *, ttl: int) -> None:
+        self.r.set(self._rec_key(tenant, job_id), raw, ex=ttl)
+
+    def cached_record(self, tenant: str, job_id: str) -> str | None:
+        return self.r.get(self._rec_key(tenant, job_id))
+
+    def drop_record(self, tenant: str, job_id: str) -> None:
+        self.r.delete(self._rec_key(tenant, job_id))
+
     # cancel ------------------------------------------------------------------
     def request_cancel(self, job_id: str, *, ttl: int = 7 * 86400) -> None:
         self.r.set(f"{self.p}cancel:{job_id}", "1", ex=ttl)

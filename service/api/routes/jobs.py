@@ -189,7 +189,11 @@ def list_jobs(
     responses=responses(404),
 )
 def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
-    return public(services, get_record(services, tenant, job_id))
+    """An unfinished job is served from its copy in Redis (no storage round trip)."""
+    rec = services.store.get_for_poll(tenant, job_id)
+    if rec is None:
+        raise HTTPException(404, f"no job {job_id!r}")
+    return public(services, rec)
 
 
 @router.get(
