@@ -25,6 +25,10 @@ what the worker polls); a finished job is left as it is (refused, unless a
 cancel was already requested: asking twice is not a conflict).
 Retry (:func:`retry`): only a failed, degraded or cancelled job, back to ``queued`` with
 its error, timestamps and cancel request cleared.
+
+A job's end has one hook: :meth:`core.jobs.JobStore.update`, through which every
+:func:`apply` is written, calls :func:`core.webhooks.job_ended` once it has stored
+a change into a terminal state (the webhook is queued, the quota slot released).
 """
 
 from __future__ import annotations

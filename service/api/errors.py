@@ -64,7 +64,7 @@ ERRORS: dict[int, dict] = {
 
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """The documented error responses of a route: 401, 422, 503 always, plus ``codes``."""
+    """The documented error responses of a route: 401, 422, 429, 503 always, plus ``codes``."""
     return {c: ERRORS[c] for c in sorted({401, 422, 429, 503, *codes})}
 
 
