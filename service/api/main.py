@@ -5,6 +5,7 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from core.config import Settings, get_settings
 from core.jobs import JobStore
@@ -46,7 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         process_dir(temp, "api")
         yield
 
-    app = FastAPI(
+    app = FastAPIOffline(  # /docs and /redoc with the package's Swagger UI files, no CDN
         title="geola reconstruction service",
         version="1",
         summary="Upload LiDAR scans, poll reconstruction jobs, download meshes.",
