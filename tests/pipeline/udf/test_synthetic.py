@@ -68,10 +68,11 @@ def test_families(family):
     assert d.patches.shape == (200, K, 3) and d.patches.dtype == np.float32
     assert np.all(d.family == S.FAMILIES.index(family))
     assert np.all(d.n_neighbours >= 8)
-    assert np.all((d.udf >= 0) & (d.udf <= R * 1.01))
+    clean = d.noise == 0
+    # a clean point within r of the query lies on the surface: the surface is within r
+    assert np.all(d.udf >= 0) and np.all(d.udf[clean] <= R * 1.01) and np.all(d.udf <= 2 * R)
     # patch points lie within r of the query, up to noise and outliers (also in the ball)
     dist = np.linalg.norm(d.patches - d.queries[:, None], axis=-1)
-    clean = d.noise == 0
     assert np.all(dist[clean] <= R * (1 + 1e-5))
 
 
@@ -135,3 +136,174 @@ def test_resample_patch_padding_and_subsample():
 def test_unknown_family():
     with pytest.raises(ValueError, match="unknown family"):
         S.generate(4, family="torus")
+
+
+# ----------------------------------------------------------------------------- LiDAR-like families
+def _dense_dist(q, surf):
+    """Distance from queries (m, 3) to a dense sample (s, 3) of a surface."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(surf).query(q)[0]
+
+
+def _tube_samples(a, u, rho, t0, t1, n_ang=720, n_ax=400):
+    u = np.asarray(u, float) / np.linalg.norm(u)
+    e1 = np.cross(u, [1.0, 0.3, 0.1])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    th, t = np.meshgrid(np.linspace(0, 2 * np.pi, n_ang), np.linspace(t0, t1, n_ax))
+    return (
+        np.asarray(a)
+        + rho * (np.cos(th)[..., None] * e1 + np.sin(th)[..., None] * e2)
+        + t[..., None] * u
+    ).reshape(-1, 3)
+
+
+def test_tube_and_holed_plane_distances_match_dense_sampling():
+    """The closed forms of a thin pole standing on the ground (a tube, a plane
+    without the pole's disc) against the nearest of ~300k samples of the surface."""
+    rng = np.random.default_rng(3)
+    rho = 0.04 * R
+    q = rng.uniform(-R, R, (400, 3)) + [0, 0, 0.5 * R]
+    tube = S._Tube([0, 0, 0], [0, 0, 1], rho, 0, 2 * R)
+    ground = S._HoledPlane(0, 0, rho, 4 * R)
+    exact = np.minimum(tube.dist(q), ground.dist(q))
+    g = np.linspace(-3 * R, 3 * R, 601)
+    gx, gy = np.meshgrid(g, g)
+    plane = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    plane = plane[np.hypot(plane[:, 0], plane[:, 1]) >= rho]
+    ring = np.stack(
+        [
+            rho * np.cos(np.linspace(0, 2 * np.pi, 720)),
+            rho * np.sin(np.linspace(0, 2 * np.pi, 720)),
+            np.zeros(720),
+        ],
+        1,
+    )
+    surf = np.concatenate([plane, ring, _tube_samples([0, 0, 0], [0, 0, 1], rho, 0, 2 * R)])
+    dense = _dense_dist(q, surf)
+    assert np.all(exact <= dense + 1e-9)  # never above a sampled distance
+    assert np.abs(exact - dense).max() < 0.01 * R  # sampling step 0.01 r
+
+
+def test_tilted_tube_and_box_corner_distances_match_dense_sampling():
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-R, R, (400, 3))
+    u = rng.normal(size=3)
+    tube = S._Tube([0.1 * R, 0, 0], u, 0.1 * R, -3 * R, 3 * R)
+    dense = _dense_dist(q, _tube_samples([0.1 * R, 0, 0], u, 0.1 * R, -3 * R, 3 * R, 1440, 1200))
+    np.testing.assert_allclose(tube.dist(q), dense, atol=0.006 * R)
+    # box corner on the ground: footprint x, y >= 0, height 0.5 r
+    prims, _, _, _, _ = _box_corner_scene()
+    exact = np.min([p.dist(q) for p in prims], axis=0)
+    t = np.linspace(-3 * R, 3 * R, 601)
+    a, b = np.meshgrid(t, t)
+    a, b = a.ravel(), b.ravel()
+    h = 0.5 * R
+    hz = np.linspace(0, h, 51)
+    c, z = np.meshgrid(t[t >= 0], hz)
+    parts = [
+        np.stack([a, b, 0 * a], 1)[(a < 0) | (b < 0)],  # ground outside the footprint
+        np.stack([0 * c.ravel(), c.ravel(), z.ravel()], 1),  # wall x = 0
+        np.stack([c.ravel(), 0 * c.ravel(), z.ravel()], 1),  # wall y = 0
+        np.stack([a, b, 0 * a + h], 1)[(a >= 0) & (b >= 0)],  # roof
+    ]
+    dense = _dense_dist(q, np.concatenate(parts))
+    assert np.all(exact <= dense + 1e-9) and np.abs(exact - dense).max() < 0.01 * R
+
+
+def _box_corner_scene():
+    class Fixed:  # ground_object draws kind 1 (corner), height 0.5 r, z0 0
+        def __init__(self):
+            self.rng = np.random.default_rng(0)
+
+        def integers(self, lo, hi):
+            return 1
+
+        def uniform(self, lo, hi, size=None):
+            return 0.5 * R / R if hi > 2 else 0.0
+
+        def random(self):
+            return 0.5
+
+    prims, centre, elev, az, up = S._lidar_scene("ground_object", 0.1 * R, Fixed(), R)
+    assert len(prims) == 5 and prims[-1].lo[2] == 0.5 * R
+    return prims, centre, elev, az, up
+
+
+def test_ray_hits_lie_on_the_surfaces_and_scan_lines_are_spaced():
+    """First hits of the simulated scanner are on the surface (UDF 0); on a plane with
+    rings, the rows are ``ratio`` times farther apart than the points along them."""
+    rng = np.random.default_rng(5)
+    scenes = [
+        [S._Rect([-8 * R, -8 * R, 0], [8 * R, 8 * R, 0])],
+        [S._Quadric(15.0, -10.0, 3 * R, R)],
+        list(_box_corner_scene()[0]),
+        [S._HoledPlane(0, 0, 0.05 * R, 8 * R), S._Tube([0, 0, 0], [0, 0, 1], 0.05 * R, 0, 8 * R)],
+    ]
+    for prims in scenes:
+        sensor = np.array([-6 * R, -2 * R, 3 * R])
+        p, rng_t = S._scan(prims, sensor, np.zeros(3), np.array([0, 0, 1.0]), 0.05 * R, 5.0, R, rng)
+        assert len(p) > 50
+        assert np.min([pr.dist(p) for pr in prims], axis=0).max() < 2e-4 * R  # quadric: < 1e-4 r
+        np.testing.assert_allclose(np.linalg.norm(p - sensor, axis=1), rng_t)
+    # rings on the ground: along-ring spacing s at the centre, rings ratio * s apart (times
+    # the grazing stretch 1 / sin(elevation) across them)
+    sensor = np.array([-20 * R, 0, 10 * R])
+    s, ratio = 0.02 * R, 6.0
+    p, _ = S._scan(scenes[0], sensor, np.zeros(3), np.array([0, 0, 1.0]), s, ratio, R, rng)
+    near = p[np.linalg.norm(p, axis=1) < R]
+    rad = np.linalg.norm(near[:, :2] - sensor[:2], axis=1)  # rings: circles about the sensor
+    rings = np.unique(np.round(rad / R, 9)) * R  # one radius per ring
+    across = np.median(np.diff(rings))
+    along = np.median(np.sort(np.linalg.norm(near[:, None] - near[None], axis=-1), 1)[:, 1])
+    stretch = 1 / np.sin(np.arctan2(10, 20))
+    assert abs(along / s - 1) < 0.1
+    assert abs(across / (ratio * s * stretch) - 1) < 0.15
+    assert 3 <= across / along <= 10 * stretch
+
+
+def test_noisy_scan_targets_are_clean_distances(monkeypatch):
+    """With a plane scene and no final rotation, the UDF of every noisy patch is |q_z|
+    (the clean plane), not the distance to its noisy points."""
+    monkeypatch.setattr(
+        S,
+        "_lidar_scene",
+        lambda name, s, rng, r: (
+            [S._Rect([-8 * r, -8 * r, 0], [8 * r, 8 * r, 0])],
+            np.zeros(3),
+            (5.0, 60.0),
+            (0.0, 360.0),
+            True,
+        ),
+    )
+
+    class Identity:
+        @staticmethod
+        def random(n, random_state=None):
+            from scipy.spatial.transform import Rotation
+
+            return Rotation.identity(n)
+
+    monkeypatch.setattr(S, "Rotation", Identity)
+    cfg = S.SyntheticConfig(outlier_p=0.0)
+    cfg.scan.update(noise_p=1.0, noise_max=0.35)
+    d = S.generate(300, seed=2, config=cfg, family="scan_lines")
+    assert d.noise.max() > 0.3  # noise up to 0.35 r at the centre's range
+    np.testing.assert_allclose(d.udf, np.abs(d.queries[:, 2]), atol=1e-7)
+    noisy = d.noise > 0.2
+    spread = np.abs(d.patches[noisy, :, 2]).mean(1)
+    assert np.median(spread) > 0.05 * R  # the points are off the plane
+    nearest = np.linalg.norm(d.patches - d.queries[:, None], axis=-1).min(1)
+    assert np.mean(np.abs(nearest - d.udf)[noisy]) > 0.03 * R  # so not their distance
+
+
+def test_lidar_mix_keeps_the_old_families():
+    old = sum(S.LIDAR_MIX[f] for f in S.SHEET_FAMILIES)
+    assert abs(sum(S.LIDAR_MIX.values()) - 1) < 1e-9 and 0.6 <= old <= 0.7
+    assert set(S.SyntheticConfig().families) == set(S.SHEET_FAMILIES)  # default unchanged
+    d = S.generate(400, seed=1, config=S.SyntheticConfig(families=S.LIDAR_MIX))
+    assert set(np.unique(d.family)) == set(range(len(S.FAMILIES)))
+    assert d.patches.shape == (400, K, 3)
+    heavy = d.family == S.FAMILIES.index("noisy_sheets")
+    assert np.all((d.noise[heavy] >= 0.1) & (d.noise[heavy] <= 0.35))

@@ -109,3 +109,36 @@ def test_cli_train(tmp_path, capsys):
     assert '"step": 5' in capsys.readouterr().out
     conf.write_text(json.dumps({"stepz": 3}))
     assert main(["train", "--config", str(conf), "--out", str(tmp_path / "run2")]) == 2
+
+
+def test_fine_tuning_starts_from_init_weights(tmp_path):
+    """``init_weights``: the run starts from those weights (lr 0 keeps them), and a
+    model config that does not match them is refused."""
+    import pytest
+
+    from pipeline.udf.checkpoint import save_weights
+
+    torch.manual_seed(123)
+    src = LocalUDFNet(_cfg().model)
+    save_weights(src, tmp_path / "init.pt", name="init")
+    cfg = _cfg(
+        steps=3,
+        lr=0.0,
+        lr_final=0.0,
+        val_every=3,
+        ckpt_every=3,
+        init_weights=str(tmp_path / "init.pt"),
+    )
+    logs = []
+    train(cfg, tmp_path / "run", synthetic=TINY, log=logs.append)
+    assert any("fine-tuning from" in s for s in logs)
+    got = load_predictor(tmp_path / "run" / "best.pt", device="cpu").model.state_dict()
+    for k, v in src.state_dict().items():
+        torch.testing.assert_close(got[k], v)
+    bad = _cfg(
+        steps=1,
+        model=ModelConfig(width=8, n_sorted=4, head=16, geo_features=False, geo_skip=False),
+        init_weights=str(tmp_path / "init.pt"),
+    )
+    with pytest.raises(ValueError, match="init_weights"):
+        train(bad, tmp_path / "run2", synthetic=TINY, log=lambda s: None)
