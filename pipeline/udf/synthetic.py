@@ -14,6 +14,24 @@ height-field *sheets* ``z = f(x, y)`` in their own frames, cut to a domain:
 - ``two_sheet``: two close sheets, parallel (gap ``0.1 r .. 1 r``) or crossing
   (angle 15-90 degrees), the layer-mixing case.
 
+LiDAR-like families (issue 13/14), scenes of closed-form primitives sampled by a
+simulated scanner (first hits of rays in rows: rings about the ground normal or
+lines, spacing across the rows 3-10x the spacing along them, sensor 4-40 r away
+so density and range noise vary within a patch, a second scan on 35 %):
+
+- ``scan_lines``: a plane (60 %) or a quadric (``k ~ U(-20, 20)``) scanned;
+- ``thin``: tubes 1-3 along-line spacings across: a pole or wire alone (any
+  direction), a pipe or wire above the ground, a pole standing on it, a railing;
+- ``ground_object``: the ground with a box edge or corner (height 0.3-3 r) or a
+  wide cylinder (radius 0.3-3 r) standing on it;
+- ``noisy_sheets``: the four sheet families with noise sigma ~ U(0.1, 0.35) r.
+
+Range noise along the rays, sigma ~ U(0, 0.35) r at the centre's range on 60 %
+of the scans, growing with the range; occlusion holes (no returns in a ball of
+radius 0.15-0.5 r near the centre) on 30 %: the surface stays (it was only not
+seen), so the target there is still the distance to it. The default mixture is
+still the four sheet families; :data:`LIDAR_MIX` adds the new ones at 35 %.
+
 The ground truth is the distance to the *clean* surface (noise and outliers are
 applied to the points only), found per sheet by a coarse grid over the domain
 (spacing r/16) and 10 levels (two moves each) of 3 x 3 local refinement in the parameter plane
@@ -596,10 +614,12 @@ def _empty(k: int) -> PatchSet:
 
 
 def heldout_config(family: str) -> tuple[str, SyntheticConfig]:
-    """The fixed held-out set of a test family: the four clean families, and ``noisy``.
+    """The fixed held-out set of a test family: any of :data:`FAMILIES`, and ``noisy``.
 
     ``noisy`` = smooth and sharp surfaces with noise sigma in [0.05, 0.1] r; the
-    others are noise- and outlier-free so that each isolates its geometry.
+    sheet families are noise- and outlier-free so that each isolates its geometry;
+    the LiDAR families keep their own range noise (and ``noisy_sheets`` its heavy
+    noise), without outliers.
     """
     clean = replace(SyntheticConfig(), noise_p=0.0, outlier_p=0.0)
     if family == "noisy":
