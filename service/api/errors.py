@@ -51,6 +51,7 @@ def _doc(description: str) -> dict:
 
 #: Responses shared by the routes (OpenAPI), by status code.
 ERRORS: dict[int, dict] = {
+    400: _doc("the body could not be read as JSON (not UTF-8, not JSON at all)"),
     401: _doc("missing or unknown API key"),
     404: _doc("no such job (or not yours)"),
     409: _doc("the job is not in a state that allows this"),

@@ -54,6 +54,11 @@ def _split(value: Any) -> Any:
     return value
 
 
+def _strings(value: Any) -> bool:
+    """A list of strings (anything else is left to pydantic's type check: a 422, not a 500)."""
+    return isinstance(value, list) and all(isinstance(v, str) for v in value)
+
+
 class _ServiceOptions(BaseModel):
     """The service-only fields of a job."""
 
@@ -75,7 +80,10 @@ class _ServiceOptions(BaseModel):
     @field_validator("formats", mode="before")
     @classmethod
     def _formats(cls, value: Any) -> Any:
-        formats = list(dict.fromkeys(f.lower() for f in _split(value) or ["ply"]))
+        value = _split(value) or ["ply"]
+        if not _strings(value):
+            return value
+        formats = list(dict.fromkeys(f.lower() for f in value))
         bad = [f for f in formats if f not in MESH_FORMATS]
         if bad:
             raise ValueError(f"unknown mesh format(s) {bad}; allowed: {list(MESH_FORMATS)}")
@@ -84,7 +92,10 @@ class _ServiceOptions(BaseModel):
     @field_validator("tags", mode="before")
     @classmethod
     def _tags(cls, value: Any) -> Any:
-        tags = list(dict.fromkeys(_split(value) or []))
+        value = _split(value) or []
+        if not _strings(value):
+            return value
+        tags = list(dict.fromkeys(value))
         if len(tags) > 32 or any(len(t) > 64 for t in tags):
             raise ValueError("at most 32 tags of at most 64 characters")
         return tags

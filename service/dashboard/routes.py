@@ -27,6 +27,7 @@ from pipeline.config import MIN_RESOLUTION
 from pipeline.meshio import DISTANCE_COLORMAP
 
 from ..api.deps import ServicesDep, TenantDep
+from ..api.errors import responses
 from ..api.options import PUBLIC, form_schema, from_form, job_options
 
 STATIC = Path(__file__).parent / "static"
@@ -78,7 +79,11 @@ def config(services: ServicesDep) -> dict[str, Any]:
     }
 
 
-@router.post("/v1/dashboard/validate", summary="Check a job's options as POST /v1/jobs does")
+@router.post(
+    "/v1/dashboard/validate",
+    summary="Check a job's options as POST /v1/jobs does",
+    responses=responses(400),  # 422 (and the rest) in the one error model, not FastAPI's list
+)
 def validate(body: dict[str, Any], services: ServicesDep, tenant: TenantDep) -> dict[str, Any]:
     return job_options(services.settings, from_form(body))
 

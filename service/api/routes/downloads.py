@@ -30,7 +30,7 @@ def _lazy(storage: Storage, key: str) -> Iterator[bytes]:
     response_class=StreamingResponse,
     responses={
         200: {"content": {"application/zip": {}}, "description": "the zip"},
-        **responses(404, 409),
+        **responses(400, 404, 409),
     },
 )
 def bulk_download(

@@ -39,7 +39,7 @@ def _upload_key(tenant: str, upload_id: str) -> str:
     status_code=201,
     response_model=UploadCreated,
     summary="Start a presigned multipart upload",
-    responses=responses(413, 501),
+    responses=responses(400, 413, 501),
 )
 def create_upload(body: UploadCreate, services: ServicesDep, tenant: TenantDep) -> UploadCreated:
     """Returns one presigned PUT URL per part; PUT each part's bytes there, then call complete_url.
