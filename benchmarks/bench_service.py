@@ -70,6 +70,7 @@ def start_stack(
         "GEOLA_API_KEYS": json.dumps({hashlib.sha256(key.encode()).hexdigest(): "bench"}),
         "GEOLA_MAX_UPLOAD_BYTES": str(4 * 1024**3), "GEOLA_PROGRESS_WRITE_INTERVAL_S": "0.5",
         "GEOLA_UPLOAD_PART_BYTES": str(8 * 1024**2),
+        "GEOLA_RATE_LIMIT_RPS": "0",  # one tenant, 200 pollers: measure latency, not 429s
         "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
     }  # fmt: skip
     procs.append(sw)
@@ -138,7 +139,7 @@ def poll_latency(c: httpx.Client, *, pollers: int, seconds: float, interval: flo
                 r = await client.get(f"/v1/jobs/{job_id}")
                 lat.append(time.perf_counter() - t)
                 if r.status_code != 200:
-                    errors.append(str(r.status_code))
+                    errors.append(str(r.status_code))  # 429s would mean the rate limit is on
                 else:
                     states.add(r.json()["state"])
             except httpx.HTTPError as exc:
@@ -359,6 +360,7 @@ def main() -> int:
             rows = api_memory(c, procs[-1].pid, tmp, gib=args.big_gib)
             _table("API peak memory (VmHWM of the uvicorn process, MiB, cumulative)",
                    ["upload", "status", "seconds", "VmHWM MiB"], rows)  # fmt: skip
+        print(f"load average at the end: {os.getloadavg()}")
         print(
             f"\nmachine: {os.cpu_count()} CPUs, {os.uname().nodename}; worker -c 1 prefork, OMP_NUM_THREADS=1"
         )
