@@ -16,20 +16,22 @@ import numpy as np
 __all__ = ["jsonable"]
 
 
-def jsonable(obj: Any) -> Any:
-    """Numpy scalars/arrays, enums and paths -> plain JSON types (recursively)."""
+def jsonable(obj: Any, *, nan: Any = None) -> Any:
+    """Numpy scalars/arrays, enums and paths -> plain JSON types (recursively);
+    infinities as "inf"/"-inf", NaN as ``nan`` (null by default; the evaluation
+    records write "nan" and read it back)."""
     if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v, nan=nan) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
+        return [jsonable(v, nan=nan) for v in obj]
     if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
+        return jsonable(obj.tolist(), nan=nan)
     if isinstance(obj, np.generic):
-        return jsonable(obj.item())
+        return jsonable(obj.item(), nan=nan)
     if isinstance(obj, Enum):
         return obj.value
     if isinstance(obj, Path):
         return str(obj)
     if isinstance(obj, float) and not np.isfinite(obj):
-        return None if np.isnan(obj) else ("inf" if obj > 0 else "-inf")
+        return nan if np.isnan(obj) else ("inf" if obj > 0 else "-inf")
     return obj
