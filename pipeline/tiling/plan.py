@@ -213,9 +213,7 @@ def overlap_voxels_for(config: ReconstructConfig, *, extra_voxels: int = 2) -> i
     """
     cfg = tile_config(config)
     radius = cfg.max_patch_radius
-    return int(math.ceil(2.0 * radius / grid_voxel_normalised(cfg.resolution))) + int(
-        extra_voxels
-    )
+    return int(math.ceil(2.0 * radius / grid_voxel_normalised(cfg.resolution))) + int(extra_voxels)
 
 
 def grid_voxel_normalised(resolution: int) -> float:
