@@ -242,6 +242,11 @@ class ExtractConfig:
         None, "iso-value in grid spacings (None: 1.2 h, retried at 1.6/2.0 h when the cut fails)"
     )
     cut: bool = _opt(True, "min-cut the double cover to one layer (open surfaces)")
+    trim: float | None = _opt(
+        1.5,
+        "remove faces farther than this many max(spacing, voxel) from every input point: gaps "
+        "up to twice that close, wider ones stay open (none: keep all)",
+    )
     snap: bool = _opt(
         True, "move vertices onto the local planes of the input points (sub-voxel; not at creases)"
     )
@@ -254,6 +259,11 @@ class ExtractConfig:
             isinstance(self.iso, int | float) and math.isfinite(self.iso) and self.iso > 0
         ):
             _fail("iso", self.iso, "a finite number > 0 or None")
+        t = self.trim
+        if t is not None and not (
+            isinstance(t, int | float) and not isinstance(t, bool) and 0 < t < math.inf
+        ):
+            _fail("trim", t, "a finite number > 0 or None")
         for name in ("cut", "snap", "retry_coarser"):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), "true or false")

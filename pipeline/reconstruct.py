@@ -45,6 +45,7 @@ from .report import build_report
 from .scale import DataScale, estimate_scale
 from .selfcheck import SelfCheck, check_tolerance, self_check
 from .snap import snap_to_points
+from .trim import trim_unsupported
 
 __all__ = [
     "ProgressCallback",
@@ -293,6 +294,15 @@ def _mesh_on_grid(
         raise ReconstructionError(f"{pc.source}: the extractor found no surface")
     if cfg.extract.snap:  # sub-voxel: onto the surface the points define
         ext.vertices, ext.info["snap"] = snap_to_points(ext.vertices, norm.points, max_shift=grid.h)
+    if cfg.extract.trim is not None:  # open the gaps no point supports
+        ext.vertices, ext.faces, ext.info["trim"] = trim_unsupported(
+            ext.vertices,
+            ext.faces,
+            norm.points,
+            distance=cfg.extract.trim * max(spacing, grid.h),
+        )
+        if len(ext.faces) == 0:
+            raise ReconstructionError(f"{pc.source}: no surface lies near the points")
     check = self_check(norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=spacing)
     if not ext.info.get("cut_ok", True):
         kept = ", ".join(f"{a['kept_fraction']:.1%} at {a['iso']} h" for a in ext.info["iso_tried"])
