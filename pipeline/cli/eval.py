@@ -58,11 +58,13 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--merge",
-        type=Path,
         nargs="+",
         default=None,
-        help="records.json of earlier runs: their runs of methods this run did not run are "
-        "added to the tables (e.g. the peers, which do not depend on our grid)",
+        metavar="RECORDS[@METHODS]",
+        help="records.json of earlier runs (@poisson,bpa: only those methods), merged per "
+        "(variant, shape, method), this run "
+        "first, over the blocks some run has ours on (e.g. the peers of a full run, which do "
+        "not depend on our grid, or a run split by --variants)",
     )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--out", type=Path, help="output folder (default results/<suite>)")
@@ -208,6 +210,8 @@ def _run(args: argparse.Namespace) -> int:
 
     def produce() -> dict:
         cfg.validate()
+        if args.report_only and args.merge and not (out / "records.json").exists():
+            return _merged(cfg, {"records": [], "floors": {}}, args.merge)
         if args.report_only:
             rec = load_records(out / "records.json")
             meta = rec.get("meta", {})
@@ -238,23 +242,36 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _merged(cfg, data: dict, paths: list[Path]) -> dict:
-    """This run's records plus, from each earlier run, the records of methods this
-    run did not run on the (variant, shape) blocks it did; tables rewritten."""
+    """This run's records with those of earlier runs: per (variant, shape, method)
+    the first found wins (this run first, then ``paths`` in order), over the
+    (variant, shape) blocks where some run has ours (so peers from a full run fill
+    in only the blocks ours was run on); tables rewritten."""
     from pipeline.evaluation.suite import load_records, write_report
 
-    records = list(data["records"])
-    ran = {r["method"] for r in records}
-    blocks = {(r["variant"], r["shape"]) for r in records}
-    for path in paths:
-        other = load_records(path)["records"]
-        records += [
-            r for r in other if r["method"] not in ran and (r["variant"], r["shape"]) in blocks
-        ]
+    runs, only = [data], [None]
+    for spec in paths:  # PATH or PATH@method,method: only those methods of that run
+        path, _, methods = str(spec).partition("@")
+        runs.append(load_records(Path(path)))
+        only.append(set(methods.split(",")) if methods else None)
+    records: dict[tuple, dict] = {}
+    floors: dict = {}
+    for run, keep in zip(runs, only, strict=True):
+        floors = {**run.get("floors", {}), **floors}
+        for r in run["records"]:
+            if keep is None or r["method"] in keep:
+                records.setdefault((r["variant"], r["shape"], r["method"]), r)
+    ours = {(v, s) for (v, s, m) in records if m.startswith("ours")}
+    kept = [r for (v, s, _), r in records.items() if (v, s) in ours]
     cfg.extra["merged_from"] = [str(p) for p in paths]
     return write_report(
         cfg,
-        records,
-        data["floors"],
+        kept,
+        {s: f for s, f in floors.items() if any(s == b for _, b in ours)},
         data.get("scans", []),
-        runtime=data.get("meta", {}).get("runtime_s", 0.0),
+        # the time of the runs merged whole (a peers-only part was run apart)
+        runtime=sum(
+            r.get("meta", {}).get("runtime_s", 0.0)
+            for r, k in zip(runs, only, strict=True)
+            if not k
+        ),
     )
