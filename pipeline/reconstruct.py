@@ -130,6 +130,9 @@ class _Normalised:
     unit: UnitCube
     n_outliers: int
     outliers: dict[str, Any]
+    #: The one search tree over ``points``: planning, the data's scale, snap,
+    #: trim and the self-check all query it (and a coarser retry reuses it).
+    tree: cKDTree
 
 
 def _read(source: str | Path | PointCloud) -> PointCloud:
@@ -157,7 +160,7 @@ def _normalise(pc: PointCloud, cfg: ReconstructConfig, unit: UnitCube | None) ->
                 unit = fit_unit_cube(pc.points[found.keep])
             pts = unit.forward(pc.points[found.keep])
         stats.update(found.summary(), seconds=time.perf_counter() - t)
-    return _Normalised(pts, unit, n_out, stats)
+    return _Normalised(pts, unit, n_out, stats, cKDTree(pts))
 
 
 @dataclass
@@ -263,7 +266,7 @@ def _mesh_on_grid(
     """Plan, evaluate, fill and extract on ``cfg``'s grid; self-check the mesh."""
     t = time.perf_counter()
     grid = Grid.for_resolution(cfg.resolution)
-    plan = plan_queries(norm.points, cKDTree(norm.points), grid, cfg)
+    plan = plan_queries(norm.points, norm.tree, grid, cfg)
     plan_time = time.perf_counter() - t
     prog("patch", 1.0)
     ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)
@@ -293,17 +296,22 @@ def _mesh_on_grid(
     if len(ext.faces) == 0:
         raise ReconstructionError(f"{pc.source}: the extractor found no surface")
     if cfg.extract.snap:  # sub-voxel: onto the surface the points define
-        ext.vertices, ext.info["snap"] = snap_to_points(ext.vertices, norm.points, max_shift=grid.h)
+        ext.vertices, ext.info["snap"] = snap_to_points(
+            ext.vertices, norm.points, max_shift=grid.h, tree=norm.tree
+        )
     if cfg.extract.trim is not None:  # open the gaps no point supports
         ext.vertices, ext.faces, ext.info["trim"] = trim_unsupported(
             ext.vertices,
             ext.faces,
             norm.points,
             distance=cfg.extract.trim * max(spacing, grid.h),
+            tree=norm.tree,
         )
         if len(ext.faces) == 0:
             raise ReconstructionError(f"{pc.source}: no surface lies near the points")
-    check = self_check(norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=spacing)
+    check = self_check(
+        norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=spacing, tree=norm.tree
+    )
     if not ext.info.get("cut_ok", True):
         kept = ", ".join(f"{a['kept_fraction']:.1%} at {a['iso']} h" for a in ext.info["iso_tried"])
         reason = f"the min-cut could not separate the double cover's layers (kept {kept})"
@@ -414,7 +422,9 @@ def reconstruct(
 
     t = time.perf_counter()
     norm = _normalise(pc, cfg, unit)
-    data = estimate_scale(norm.points)  # the scan's own spacing and noise, unit-cube units
+    data = estimate_scale(
+        norm.points, tree=norm.tree
+    )  # the scan's own spacing and noise, unit-cube units
     run_cfg, grid_choice = _choose_grid(cfg, data)
     timings["normalise"] = time.perf_counter() - t
     prog("patch", 0.2)  # each step ends at a callback: a cancel waits for one step at most

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .queries import Grid
+
 __all__ = ["DataScale", "estimate_scale", "point_spacing", "MIN_AUTO_RESOLUTION", "SPACING_K"]
 
 #: Points per voxel edge: h >= spacing / SPACING_RATIO. The dev suite's clean
@@ -52,10 +54,11 @@ class DataScale:
         h_spacing = self.spacing / SPACING_RATIO
         h_noise = NOISE_RATIO * self.noise
         h = max(h_spacing, h_noise)
-        # resolution R has R - 2 voxels over 1 + 2 margin, margin = 0.02 * 256 / R
-        # (pipeline.queries.Grid): R - 2 = (1 + 10.24 / R) / h, solved for R
-        r = 0.5 * ((2 + 1 / h) + np.sqrt((2 + 1 / h) ** 2 + 4 * 10.24 / h))
-        res = int(np.clip(2 * int(r // 2), MIN_AUTO_RESOLUTION, maximum))
+        # the finest grid whose voxel (pipeline.queries.Grid, margin included) is >= h
+        lo = min(MIN_AUTO_RESOLUTION, maximum)
+        res = max(
+            (r for r in range(lo, maximum + 1, 2) if Grid.for_resolution(r).h >= h), default=lo
+        )
         which = "noise" if h_noise > h_spacing else "spacing"
         if res == maximum:
             why = f"the maximum ({maximum}): the data supports a voxel of {h:.4g}"
@@ -82,7 +85,9 @@ def point_spacing(points: np.ndarray, *, sample: int | None = 20_000, seed: int 
     return float(np.median(d[:, SPACING_K]))
 
 
-def estimate_scale(points: np.ndarray, *, sample: int = 20_000, seed: int = 0) -> DataScale:
+def estimate_scale(
+    points: np.ndarray, *, sample: int = 20_000, seed: int = 0, tree: cKDTree | None = None
+) -> DataScale:
     """:class:`DataScale` of a cloud from a sample of its points (medians need
     few): one kNN query and a batch of 3x3 eigenvalue problems."""
     pts = np.asarray(points, dtype=np.float64)
@@ -91,7 +96,8 @@ def estimate_scale(points: np.ndarray, *, sample: int = 20_000, seed: int = 0) -
         return DataScale(0.0, 0.0)
     rng = np.random.default_rng(seed)
     q = pts if len(pts) <= sample else pts[rng.choice(len(pts), sample, replace=False)]
-    d, idx = cKDTree(pts).query(q, k=k + 1, workers=-1)
+    tree = tree if tree is not None else cKDTree(pts)
+    d, idx = tree.query(q, k=k + 1, workers=-1)
     spacing = float(np.median(d[:, SPACING_K]))
     nb = pts[idx]  # (m, k + 1, 3), the point itself included
     c = nb - nb.mean(axis=1, keepdims=True)

@@ -94,6 +94,7 @@ def self_check(
     voxel: float,
     spacing: float | None = None,
     seed: int = 0,
+    tree: cKDTree | None = None,
 ) -> SelfCheck:
     """Coverage and precision of a mesh against its own input (same frame).
 
@@ -107,6 +108,8 @@ def self_check(
         The grid spacing the mesh was extracted on (same units as the points).
     spacing : float, optional
         The scan's spacing if already known (:func:`pipeline.scale.point_spacing`).
+    tree : cKDTree, optional
+        A search tree over ``points`` the caller already has.
     """
     pts = np.asarray(points, dtype=np.float64)
     v = np.asarray(vertices, dtype=np.float64)
@@ -121,7 +124,8 @@ def self_check(
     q = pts if len(pts) <= MAX_POINTS else pts[rng.choice(len(pts), MAX_POINTS, replace=False)]
     d_in, _ = cKDTree(v).query(q, k=1, distance_upper_bound=tol * 1.0001, workers=-1)
     coverage = float(np.mean(d_in <= tol))
-    d_out, _ = cKDTree(pts).query(v, k=1, distance_upper_bound=tol * 1.0001, workers=-1)
+    tree = tree if tree is not None else cKDTree(pts)
+    d_out, _ = tree.query(v, k=1, distance_upper_bound=tol * 1.0001, workers=-1)
     w = _vertex_areas(v, f)
     precision = float(w[d_out <= tol].sum() / max(w.sum(), 1e-300))
     reasons = []

@@ -9,11 +9,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-
-def _int_or_word(text: str) -> int | str:
-    from pipeline.cli.reconstruct import _int_or_word as parse
-
-    return parse(text)
+from pipeline.cli.reconstruct import int_or_word
 
 
 def _shared_data() -> Path:
@@ -52,7 +48,7 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--resolution",
-        type=_int_or_word,
+        type=int_or_word,
         help="ours' grid resolution, or 'auto' (the data's grid, the product default; "
         "default: the suite's)",
     )

@@ -54,7 +54,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
         shown = opt.default.value if isinstance(opt.default, Enum) else opt.default
         help_ = f"{opt.help} (default: {shown})".replace("%", "%%")
         kinds = [t for t in get_args(opt.type) if t is not type(None)] or [opt.type]
-        kind = _int_or_word if set(kinds) == {int, str} else kinds[0]
+        kind = int_or_word if set(kinds) == {int, str} else kinds[0]
         if kind is bool:  # cut: on by default, --no-cut turns it off
             g.add_argument(
                 "--no-" + opt.name.replace("_", "-"),
@@ -89,7 +89,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
             g.add_argument(flag, dest=opt.name, type=kind, help=help_, default=_UNSET)
 
 
-def _int_or_word(text: str) -> int | str:
+def int_or_word(text: str) -> int | str:
     """An integer, or a word such as "auto" (the config says which words)."""
     try:
         return int(text)

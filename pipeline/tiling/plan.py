@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from pipeline.config import ReconstructConfig
-from pipeline.queries import grid_margin
+from pipeline.queries import Grid
 
 
 @dataclass(frozen=True)
@@ -218,7 +218,7 @@ def overlap_voxels_for(config: ReconstructConfig, *, extra_voxels: int = 2) -> i
 
 def grid_voxel_normalised(resolution: int) -> float:
     """Site spacing of the pipeline's grid in unit-cube units."""
-    return (1.0 + 2.0 * grid_margin(resolution)) / (resolution - 2)
+    return Grid.for_resolution(resolution).h
 
 
 def plan_tiles(
