@@ -145,6 +145,12 @@ class SamplingConfig:
         public=True,
     )
     max_resolution: int = _opt(256, "the finest grid 'auto' may pick")
+    max_auto_tiles: int = _opt(
+        8,
+        "with resolution 'auto': when the data supports a voxel at least 1.5x finer than one "
+        "max_resolution grid, reconstruct in tiles of max_resolution at the finest voxel "
+        "that needs at most this many tiles (0: never tile)",
+    )
     min_neighbours: int = _opt(5, "a query needs more than this many points within r0 (LoSF: 5)")
     gather_k: int = _opt(256, "nearest points gathered per query (patches subsample them)")
     refine_threshold: float | None = _opt(
@@ -163,6 +169,9 @@ class SamplingConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "resolution", check_resolution(self.resolution, allow_auto=True))
         object.__setattr__(self, "max_resolution", check_resolution(self.max_resolution))
+        m = self.max_auto_tiles
+        if isinstance(m, bool) or not isinstance(m, int) or m < 0:
+            _fail("max_auto_tiles", m, "an integer >= 0 (0: never tile)")
         if not isinstance(self.min_neighbours, int) or self.min_neighbours < 0:
             _fail("min_neighbours", self.min_neighbours, "an integer >= 0")
         if not isinstance(self.gather_k, int) or self.gather_k < self.min_neighbours + 1:

@@ -31,10 +31,11 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .config import Mode, OutlierMode, ReconstructConfig
+from .config import AUTO, Mode, OutlierMode, ReconstructConfig
 from .errors import ReconstructionError
 from .fill import fill_grid, scatter_values
 from .io import PointCloud, PointCloudError, read_points
+from .jsonutil import jsonable
 from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
 from .outliers import find_outliers
@@ -330,6 +331,130 @@ def _choose_grid(cfg: ReconstructConfig, data: DataScale) -> tuple[ReconstructCo
     return cfg.replace(resolution=res), {"resolution": res, "reason": why}
 
 
+def _choose_tiling(
+    cfg: ReconstructConfig, data: DataScale, norm: _Normalised, pc: PointCloud
+) -> tuple[Any, np.ndarray] | None:
+    """With "auto", tiles instead of one grid when the data supports a voxel
+    well past ``max_resolution`` (:mod:`pipeline.tiling.auto`): the choice and
+    the points the tiles get (input units, outliers dropped), or None. A tile
+    (a given ``unit``) never tiles again: its resolution is always given."""
+    if not cfg.auto_resolution or cfg.sampling.max_auto_tiles < 1 or data.spacing <= 0:
+        return None
+    from .tiling.auto import choose_tiling
+
+    h, _ = data.voxel()
+    scale = norm.unit.scale
+    points = norm.unit.inverse(norm.points, offset=pc.offset)
+    tiling = choose_tiling(
+        points,
+        data_voxel=h / scale,
+        grid_voxel=Grid.for_resolution(cfg.sampling.max_resolution).h / scale,
+        config=cfg,
+    )
+    return None if tiling is None else (tiling, points)
+
+
+def _reconstruct_tiled(
+    pc: PointCloud,
+    cfg: ReconstructConfig,
+    norm: _Normalised,
+    data: DataScale,
+    tiling: Any,
+    points: np.ndarray,
+    prog: _Progress,
+    timings: dict[str, float],
+    t_start: float,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The tiled run an auto grid chose: tiles of ``max_resolution`` on the
+    lattice of ``tiling.voxel``, merged; the report has the single-grid run's
+    keys (timings, counts, self_check, grid, ...) plus ``tiling`` (the tiled
+    run's own report: plan, per-tile reports, merge). Raises TileError."""
+    from .tiling.run import reconstruct_tiled
+    from .tiling.sources import ScanSource
+
+    spans = {"tile": ("patch", 0.0, 0.1), "reconstruct": ("udf", 0.1, 0.85)}
+
+    def on_progress(stage: str, f: float) -> None:
+        name, lo, width = spans.get(stage, ("extract", 0.95, 0.05))
+        prog(name, (f - lo) / width)
+
+    source = ScanSource.from_array(points, name=str(pc.source), format=pc.format)
+    tiles_cfg = cfg.replace(resolution=tiling.resolution)
+    res = reconstruct_tiled(
+        source, voxel=tiling.voxel, config=tiles_cfg, workers=1, progress=on_progress
+    )
+    tiled = res.report
+    vertices = np.asarray(res.vertices, dtype=np.float64)
+    faces = np.asarray(res.faces, dtype=np.int64)
+    if len(faces) == 0:
+        raise ReconstructionError(f"{pc.source}: no tile produced a surface")
+    reports = [t.get("report") or {} for t in tiled["tiles"]]
+    summed: dict[str, float] = {}
+    counted: dict[str, int] = {}
+    for r in reports:
+        for k, v in (r.get("timings") or {}).items():
+            summed[k] = summed.get(k, 0.0) + float(v)
+        for k in ("queries_evaluated", "queries_filled"):
+            counted[k] = counted.get(k, 0) + int((r.get("counts") or {}).get(k, 0))
+    t = tiled["timings"]
+    out_timings = {
+        "read": timings["read"],
+        # the tiler and the scan-wide schedule are the tiled run's patch stage
+        "patch": timings["normalise"] + float(t["tile"]) + summed.get("patch", 0.0),
+        "udf": summed.get("udf", 0.0),
+        "extract": summed.get("extract", 0.0) + float(t["merge"]),
+        "tile": float(t["tile"]),
+        "reconstruct": float(t["reconstruct"]),
+        "merge": float(t["merge"]),
+        "total": time.perf_counter() - t_start,
+    }
+    unit = norm.unit
+    check = self_check(
+        norm.points,
+        unit.forward(vertices - pc.offset),
+        faces,
+        voxel=tiling.voxel * unit.scale,
+        spacing=data.spacing,
+        tree=norm.tree,
+    )
+    model = next((r["model"] for r in reports if r.get("model")), {})
+    report = {
+        "source": pc.source,
+        "format": pc.format,
+        "timings": {k: round(float(v), 4) for k, v in out_timings.items()},
+        "counts": {
+            "points_read": int(pc.n_read),
+            "points_dropped_nonfinite": int(pc.n_nonfinite),
+            "points_dropped_duplicate": int(pc.n_duplicates),
+            "points_dropped_outliers": int(norm.n_outliers),
+            "queries_evaluated": counted.get("queries_evaluated", 0),
+            "queries_filled": counted.get("queries_filled", 0),
+            "vertices": int(len(vertices)),
+            "faces": int(len(faces)),
+            "tiles": int(tiled["counts"]["tiles"]),
+        },
+        "options": cfg.to_flat(),
+        "model": model,
+        "stages": {
+            "outliers": norm.outliers,
+            "offset": pc.offset.tolist(),
+            "unit_cube": {"centre": unit.centre.tolist(), "scale": unit.scale},
+        },
+        "self_check": _check_in_input_units(check, unit).as_dict(),
+        "grid": {
+            "resolution": AUTO,
+            "resolution_used": tiling.resolution,
+            "tiled": True,
+            **tiling.as_dict(),
+            "spacing": data.spacing / unit.scale,
+            "noise": data.noise / unit.scale,
+            "reason": tiling.reason,
+        },
+        "tiling": tiled,
+    }
+    return vertices, faces, jsonable(report)
+
+
 #: The coarsest grid a failed check falls back to.
 MIN_RETRY_RESOLUTION = 64
 
@@ -426,7 +551,19 @@ def reconstruct(
         norm.points, tree=norm.tree
     )  # the scan's own spacing and noise, unit-cube units
     run_cfg, grid_choice = _choose_grid(cfg, data)
+    tiled = None if unit is not None else _choose_tiling(cfg, data, norm, pc)
     timings["normalise"] = time.perf_counter() - t
+    if tiled is not None:
+        from .tiling.run import TileError
+
+        try:
+            vertices, faces, report = _reconstruct_tiled(
+                pc, cfg, norm, data, *tiled, prog, timings, t_start
+            )
+        except (TileError, ReconstructionError) as exc:  # one grid after all, and why
+            grid_choice["tiled_failed"] = f"{tiled[0].reason}; failed: {exc}"
+        else:
+            return _finish(vertices, faces, report, gt_frame, prog, progress)
     prog("patch", 0.2)  # each step ends at a callback: a cancel waits for one step at most
     t = time.perf_counter()
     predictor = _load_predictor(cfg.runtime.weights, cfg.runtime.device)
@@ -479,6 +616,18 @@ def reconstruct(
             "noise": data.noise / norm.unit.scale,
         },
     )
+    return _finish(vertices, faces, report, gt_frame, prog, progress)
+
+
+def _finish(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    report: dict,
+    gt_frame: Any,
+    prog: _Progress,
+    progress: ProgressCallback | None,
+) -> ReconstructionResult:
+    """GT metrics when asked for, the last progress calls, the result."""
     if gt_frame is not None:
         from .metrics import gt_metrics
 

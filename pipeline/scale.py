@@ -49,17 +49,21 @@ class DataScale:
     spacing: float
     noise: float
 
-    def resolution(self, maximum: int) -> tuple[int, str]:
-        """The grid this data supports, at most ``maximum``, and why."""
+    def voxel(self) -> tuple[float, str]:
+        """The finest voxel this data supports (unit-cube units) and what sets
+        it ("spacing" or "noise"): ``max(spacing / SPACING_RATIO, NOISE_RATIO x noise)``."""
         h_spacing = self.spacing / SPACING_RATIO
         h_noise = NOISE_RATIO * self.noise
-        h = max(h_spacing, h_noise)
+        return max(h_spacing, h_noise), "noise" if h_noise > h_spacing else "spacing"
+
+    def resolution(self, maximum: int) -> tuple[int, str]:
+        """The grid this data supports, at most ``maximum``, and why."""
+        h, which = self.voxel()
         # the finest grid whose voxel (pipeline.queries.Grid, margin included) is >= h
         lo = min(MIN_AUTO_RESOLUTION, maximum)
         res = max(
             (r for r in range(lo, maximum + 1, 2) if Grid.for_resolution(r).h >= h), default=lo
         )
-        which = "noise" if h_noise > h_spacing else "spacing"
         if res == maximum:
             why = f"the maximum ({maximum}): the data supports a voxel of {h:.4g}"
         elif res == MIN_AUTO_RESOLUTION:

@@ -64,6 +64,23 @@ class ScanSource:
     _array: np.ndarray | None = None  # memory map or loaded cloud (input coords)
     _offset: np.ndarray | None = None  # added to _array rows (fallback reader)
 
+    @classmethod
+    def from_array(
+        cls,
+        points: np.ndarray,
+        *,
+        offset: np.ndarray | None = None,
+        name: str = "points",
+        format: str = "array",
+    ) -> ScanSource:
+        """A cloud already in memory ((n, 3) rows; input = row + ``offset``), e.g.
+        the points :func:`pipeline.reconstruct.reconstruct` has read, as a source."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ScanSourceError(f"{name}: expected an (n, >=3) array, got {pts.shape}")
+        off = None if offset is None else np.asarray(offset, dtype=np.float64)
+        return cls(Path(name), format, len(pts), False, _array=pts, _offset=off)
+
     def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[np.ndarray]:
         """Yield (n, 3) float64 chunks in input coordinates, non-finite rows kept."""
         if chunk_size < 1:

@@ -1,0 +1,105 @@
+"""Issue 13: an auto grid whose data supports a finer voxel than one
+``max_resolution`` grid goes to tiles (bounded by ``max_auto_tiles``) and says
+so in the report; an explicit resolution, ``--voxel`` or ``max_auto_tiles 0``
+override. The network and DCUDF are the fast stand-ins of test_reconstruct."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import pipeline.reconstruct as R
+from pipeline.cli import main
+from pipeline.config import ConfigError, ReconstructConfig
+from pipeline.io import PointCloud
+from pipeline.queries import Grid
+from pipeline.tiling.auto import TILE_GAIN, choose_tiling
+from tests.pipeline.test_reconstruct import NearestPoint, marching_cubes
+
+#: One tile's grid here: the smallest with a core (40 voxels) past twice the
+#: 14-voxel overlap, so the test is quick.
+MAX_RES = 80
+OFFSET = np.array([500_000.0, 4_000_000.0, 100.0])
+
+
+@pytest.fixture
+def standins(monkeypatch):
+    """The exact UDF of the patch points and marching cubes (test_reconstruct)."""
+    net = NearestPoint()
+    monkeypatch.setattr(R, "_load_predictor", lambda weights, device: net)
+    monkeypatch.setattr(R, "_extract", marching_cubes)
+    return net
+
+
+def _sheet(n: int = 6000, seed: int = 0) -> np.ndarray:
+    """A gently curved 30 x 10 m sheet: its spacing (~0.3 m) supports a voxel
+    far finer than an 80 grid over 30 m (0.43 m)."""
+    rng = np.random.default_rng(seed)
+    xy = rng.random((n, 2)) * [30.0, 10.0]
+    z = 0.4 * np.sin(xy[:, 0] / 5.0)
+    return np.column_stack([xy, z])
+
+
+def _cloud(pts: np.ndarray) -> PointCloud:
+    return PointCloud.from_array(pts + OFFSET, source="sheet")
+
+
+def _cfg(**kw) -> ReconstructConfig:
+    return ReconstructConfig.from_flat(max_resolution=MAX_RES, device="cpu", **kw)
+
+
+def test_auto_grid_past_the_cap_goes_tiled_and_says_so(standins):
+    res = R.reconstruct(_cloud(_sheet()), _cfg(max_auto_tiles=4))
+    g = res.report["grid"]
+    assert g["tiled"] is True and g["resolution"] == "auto"
+    assert g["reason"].startswith("tiled: the data supports voxel")
+    assert f"max_resolution {MAX_RES}" in g["reason"]
+    assert 2 <= g["tiles"] <= 4 == res.report["options"]["max_auto_tiles"]
+    assert g["tile_resolution"] == g["resolution_used"] == MAX_RES
+    # the finest voxel within the cap: coarser than the data's, finer than one grid
+    assert g["data_voxel"] <= g["voxel"] <= g["grid_voxel"] / TILE_GAIN
+    plan = res.report["tiling"]["plan"]
+    assert plan["voxel"] == pytest.approx(g["voxel"]) and plan["resolution"] == MAX_RES
+    assert res.report["counts"]["tiles"] == g["tiles"]
+    # the single-grid report's keys, flat numbers where the worker reads them
+    assert {"read", "patch", "udf", "extract", "total"} <= set(res.report["timings"])
+    assert all(isinstance(v, float) for v in res.report["timings"].values())
+    assert all(isinstance(v, int) for v in res.report["counts"].values())
+    assert res.report["self_check"]["coverage"] > 0.9
+    json.dumps(res.report)
+    # one mesh in the input frame (the offset put back)
+    assert len(res.faces) > 1000
+    assert np.allclose(res.vertices.min(axis=0)[:2], OFFSET[:2], atol=1.0)
+
+
+def test_given_resolution_or_no_tiles_keep_one_grid(standins):
+    cloud = _cloud(_sheet())
+    given = R.reconstruct(cloud, _cfg(resolution=MAX_RES, max_auto_tiles=4))
+    assert given.report["grid"]["reason"] == "given" and "tiling" not in given.report
+    off = R.reconstruct(cloud, _cfg(max_auto_tiles=0))
+    assert "tiling" not in off.report and off.report["grid"]["resolution_used"] == MAX_RES
+    assert off.report["grid"]["reason"].startswith(f"the maximum ({MAX_RES})")
+
+
+def test_no_tiles_when_the_gain_is_small_or_the_grid_too_coarse_for_tiles():
+    pts = _sheet() + OFFSET
+    h = Grid.for_resolution(MAX_RES).h * 30.0 / 1.0  # about one grid's voxel, metres
+    cfg = _cfg()
+    assert choose_tiling(pts, data_voxel=h / 1.2, grid_voxel=h, config=cfg) is None
+    assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=cfg) is not None
+    small = ReconstructConfig.from_flat(max_resolution=64)  # a 64 tile is all overlap
+    assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=small) is None
+    with pytest.raises(ConfigError, match="max_auto_tiles"):
+        ReconstructConfig.from_flat(max_auto_tiles=-1)
+
+
+def test_cli_voxel_overrides_the_auto_choice(standins, tmp_path):
+    np.save(tmp_path / "sheet.npy", _sheet() + OFFSET)
+    out = tmp_path / "m.ply"
+    args = ["reconstruct", str(tmp_path / "sheet.npy"), "-o", str(out), "--quiet"]
+    args += ["--max-resolution", str(MAX_RES), "--device", "cpu", "--max-auto-tiles", "4"]
+    assert main([*args, "--voxel", "1.0"]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["plan"]["voxel"] == 1.0 and report["counts"]["tiles"] == 1
