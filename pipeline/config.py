@@ -163,6 +163,12 @@ class SamplingConfig:
     )
     scale_c: float = _opt(1.0, "factor on the k-th neighbour distance (see scale_k)")
     scale_cap: float = _opt(3.0, "the data-scaled radius is at most this many r0")
+    tile_scale_cap: float | None = _opt(
+        None,
+        "in tiles: the data-scaled radius at most this many r0 (None: s_max, so the overlap "
+        "stays 2 x 1.35 r0; the automatic tiles of an auto grid keep scale_cap and a wider "
+        "overlap, so sparse parts keep their patches as on one grid)",
+    )
     outliers: OutlierMode = _opt(OutlierMode.AUTO, "drop stray points before patching (auto|off)")
     seed: int = _opt(0, "seed of the random patch subsets")
 
@@ -182,10 +188,12 @@ class SamplingConfig:
         object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
         if isinstance(self.scale_k, bool) or not isinstance(self.scale_k, int) or self.scale_k < 0:
             _fail("scale_k", self.scale_k, "an integer >= 0 (0: off)")
-        for name in ("scale_c", "scale_cap"):
+        for name in ("scale_c", "scale_cap", "tile_scale_cap"):
             v = getattr(self, name)
+            if v is None and name == "tile_scale_cap":
+                continue
             if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < math.inf):
-                _fail(name, v, "a finite number > 0")
+                _fail(name, v, "a finite number > 0" + (" or None" if name[0] == "t" else ""))
         if not isinstance(self.seed, int):
             _fail("seed", self.seed, "an integer")
 

@@ -379,9 +379,8 @@ def _reconstruct_tiled(
         prog(name, (f - lo) / width)
 
     source = ScanSource.from_array(points, name=str(pc.source), format=pc.format)
-    tiles_cfg = cfg.replace(resolution=tiling.resolution)
     res = reconstruct_tiled(
-        source, voxel=tiling.voxel, config=tiles_cfg, workers=1, progress=on_progress
+        source, voxel=tiling.voxel, config=tiling.config, workers=1, progress=on_progress
     )
     tiled = res.report
     vertices = np.asarray(res.vertices, dtype=np.float64)
@@ -409,14 +408,24 @@ def _reconstruct_tiled(
         "total": time.perf_counter() - t_start,
     }
     unit = norm.unit
-    check = self_check(
-        norm.points,
-        unit.forward(vertices - pc.offset),
-        faces,
-        voxel=tiling.voxel * unit.scale,
-        spacing=data.spacing,
-        tree=norm.tree,
-    )
+    h = tiling.voxel * unit.scale
+    v_unit = unit.forward(vertices - pc.offset)
+    trim_info = None
+    if cfg.extract.trim is not None:
+        # each tile trimmed at its own spacing (the far tiles of a sweep: up to 3x
+        # the scan's); the scan's spacing is the rule of one grid (KITTI: precision@2
+        # 0.66 after the tiles' trims, 0.90 after this one, coverage@2 0.967 -> 0.966)
+        v_unit, faces, trim_info = trim_unsupported(
+            v_unit,
+            faces,
+            norm.points,
+            distance=cfg.extract.trim * max(data.spacing, h),
+            tree=norm.tree,
+        )
+        if len(faces) == 0:
+            raise ReconstructionError(f"{pc.source}: no surface lies near the points")
+        vertices = unit.inverse(v_unit, offset=pc.offset)
+    check = self_check(norm.points, v_unit, faces, voxel=h, spacing=data.spacing, tree=norm.tree)
     model = next((r["model"] for r in reports if r.get("model")), {})
     report = {
         "source": pc.source,
@@ -439,6 +448,7 @@ def _reconstruct_tiled(
             "outliers": norm.outliers,
             "offset": pc.offset.tolist(),
             "unit_cube": {"centre": unit.centre.tolist(), "scale": unit.scale},
+            "trim": trim_info,
         },
         "self_check": _check_in_input_units(check, unit).as_dict(),
         "grid": {

@@ -31,7 +31,14 @@ import numpy as np
 from pipeline.config import ReconstructConfig
 from pipeline.tiling.plan import overlap_voxels_for, plan_tiles, tile_config
 
-__all__ = ["AutoTiling", "TILE_GAIN", "VOXEL_STEP", "choose_tiling", "occupied_tiles"]
+__all__ = [
+    "AutoTiling",
+    "TILE_GAIN",
+    "VOXEL_STEP",
+    "auto_tile_config",
+    "choose_tiling",
+    "occupied_tiles",
+]
 
 #: Tile only when the voxel becomes at least this much finer than one grid's.
 TILE_GAIN = 1.5
@@ -52,6 +59,7 @@ class AutoTiling:
     grid_voxel: float  #: one max_resolution grid's voxel over the whole cloud
     resolution: int  #: one tile's grid
     reason: str
+    config: ReconstructConfig | None = None  #: what the tiles run (auto_tile_config)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -75,6 +83,18 @@ def occupied_tiles(points: np.ndarray, voxel: float, config: ReconstructConfig) 
     return int(len(np.unique(tid))), plan
 
 
+def auto_tile_config(config: ReconstructConfig) -> ReconstructConfig:
+    """The tiles' configuration: one ``max_resolution`` grid each, and the
+    data-scaled radius capped as on one grid (``scale_cap`` r0, not the
+    explicit tiles' s_max), with the overlap widened to match: a sparse part
+    (a sweep's far rings) keeps the patches one grid would give it (KITTI:
+    with the s_max cap 5.6 % of the points ended more than 2 spacings from the
+    mesh, nearly all of them where the local spacing is over 4 times the median)."""
+    s = config.sampling
+    cap = s.scale_cap if s.tile_scale_cap is None else s.tile_scale_cap
+    return config.replace(resolution=s.max_resolution, tile_scale_cap=cap)
+
+
 def choose_tiling(
     points: np.ndarray, *, data_voxel: float, grid_voxel: float, config: ReconstructConfig
 ) -> AutoTiling | None:
@@ -86,7 +106,7 @@ def choose_tiling(
     if cap < 1 or not (data_voxel > 0) or data_voxel * TILE_GAIN > grid_voxel:
         return None
     pts = np.asarray(points, dtype=np.float64)
-    tcfg = tile_config(config)
+    tcfg = tile_config(auto_tile_config(config))
     resolution = tcfg.resolution
     overlap = overlap_voxels_for(tcfg)
     if resolution - 2 - 2 * (overlap + MARGIN_VOXELS) <= 2 * overlap:
@@ -114,6 +134,7 @@ def choose_tiling(
                 grid_voxel=float(grid_voxel),
                 resolution=int(resolution),
                 reason=reason,
+                config=auto_tile_config(config),
             )
         voxel *= VOXEL_STEP
     return None

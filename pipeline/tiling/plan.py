@@ -197,11 +197,13 @@ def tile_config(config: ReconstructConfig | None = None) -> ReconstructConfig:
     """The configuration every tile of a scan runs with, the plan's overlap
     included: a tile's grid is its lattice box, so no coarser retry (it would
     break the seams), and the data-scaled radius at most r0 s_max, so the
-    overlap stays what the paper's radii need (a 3 r0 cap would double it)."""
+    overlap stays what the paper's radii need (a 3 r0 cap would double it), or
+    at most ``tile_scale_cap`` r0 where that is set (the automatic tiles of an
+    auto grid: :mod:`pipeline.tiling.auto`)."""
     cfg = config if config is not None else ReconstructConfig()
-    return cfg.replace(
-        retry_coarser=False, scale_cap=min(cfg.sampling.scale_cap, cfg.radius.max_factor)
-    )
+    s = cfg.sampling
+    cap = cfg.radius.max_factor if s.tile_scale_cap is None else s.tile_scale_cap
+    return cfg.replace(retry_coarser=False, scale_cap=min(s.scale_cap, cap))
 
 
 def overlap_voxels_for(config: ReconstructConfig, *, extra_voxels: int = 2) -> int:

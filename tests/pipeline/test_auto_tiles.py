@@ -18,9 +18,9 @@ from pipeline.queries import Grid
 from pipeline.tiling.auto import TILE_GAIN, choose_tiling
 from tests.pipeline.test_reconstruct import NearestPoint, marching_cubes
 
-#: One tile's grid here: the smallest with a core (40 voxels) past twice the
-#: 14-voxel overlap, so the test is quick.
-MAX_RES = 80
+#: One tile's grid here: small (quick), with a core (76 voxels) past twice the
+#: 28-voxel overlap of the automatic tiles (the data-scaled radius up to 3 r0).
+MAX_RES = 144
 OFFSET = np.array([500_000.0, 4_000_000.0, 100.0])
 
 
@@ -33,9 +33,9 @@ def standins(monkeypatch):
     return net
 
 
-def _sheet(n: int = 6000, seed: int = 0) -> np.ndarray:
-    """A gently curved 30 x 10 m sheet: its spacing (~0.3 m) supports a voxel
-    far finer than an 80 grid over 30 m (0.43 m)."""
+def _sheet(n: int = 12_000, seed: int = 0) -> np.ndarray:
+    """A gently curved 30 x 10 m sheet: its spacing (~0.2 m) supports a voxel
+    (~0.1 m) far finer than a 144 grid over 30 m (0.23 m)."""
     rng = np.random.default_rng(seed)
     xy = rng.random((n, 2)) * [30.0, 10.0]
     z = 0.4 * np.sin(xy[:, 0] / 5.0)
@@ -89,7 +89,7 @@ def test_no_tiles_when_the_gain_is_small_or_the_grid_too_coarse_for_tiles():
     cfg = _cfg()
     assert choose_tiling(pts, data_voxel=h / 1.2, grid_voxel=h, config=cfg) is None
     assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=cfg) is not None
-    small = ReconstructConfig.from_flat(max_resolution=64)  # a 64 tile is all overlap
+    small = ReconstructConfig.from_flat(max_resolution=96)  # a 96 tile is nearly all overlap
     assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=small) is None
     with pytest.raises(ConfigError, match="max_auto_tiles"):
         ReconstructConfig.from_flat(max_auto_tiles=-1)
