@@ -118,7 +118,11 @@ def _percentiles(values: list[float]) -> list[str]:
 
 def poll_latency(c: httpx.Client, *, pollers: int, seconds: float, interval: float) -> list:
     """``pollers`` clients each GET /v1/jobs/{id} every ``interval`` s for ``seconds`` while a
-    resolution-256 job computes; returns one table row (ms)."""
+    resolution-256 job computes; returns one table row (ms).
+
+    The pollers are keep-alive HTTP/1.1 connections driven by plain asyncio streams,
+    not httpx: 200 httpx clients in one process spend more CPU than the API answering
+    them, and a starved client inflates the latency it measures."""
     import asyncio
 
     data = (SCANS / "laspy_autzen_trim.laz").read_bytes()
@@ -126,32 +130,50 @@ def poll_latency(c: httpx.Client, *, pollers: int, seconds: float, interval: flo
         "id"
     ]
     _wait(c, job_id, ("running",), poll=0.05)
+    host, port = c.base_url.host, c.base_url.port
+    request = (
+        f"GET /v1/jobs/{job_id} HTTP/1.1\r\nHost: {host}:{port}\r\n"
+        f"X-API-Key: {c.headers['X-API-Key']}\r\n\r\n"
+    ).encode()
     lat: list[float] = []
     errors: list[str] = []
     states: set[str] = set()
 
-    async def poller(client: httpx.AsyncClient, offset: float) -> None:
+    async def get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> tuple[int, bytes]:
+        writer.write(request)
+        head = await reader.readuntil(b"\r\n\r\n")
+        status = int(head.split(b" ", 2)[1])
+        length = next(
+            int(line.split(b":", 1)[1])
+            for line in head.split(b"\r\n")
+            if line.lower().startswith(b"content-length:")
+        )
+        return status, await reader.readexactly(length)
+
+    async def poller(offset: float) -> None:
         await asyncio.sleep(offset)
+        reader, writer = await asyncio.open_connection(host, port)
         end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
-            t = time.perf_counter()
-            try:
-                r = await client.get(f"/v1/jobs/{job_id}")
-                lat.append(time.perf_counter() - t)
-                if r.status_code != 200:
-                    errors.append(str(r.status_code))  # 429s would mean the rate limit is on
-                else:
-                    states.add(r.json()["state"])
-            except httpx.HTTPError as exc:
-                errors.append(type(exc).__name__)
-            await asyncio.sleep(max(0.0, interval - (time.perf_counter() - t)))
+        try:
+            while time.perf_counter() < end:
+                t = time.perf_counter()
+                try:
+                    status, body = await asyncio.wait_for(get(reader, writer), 30)
+                    lat.append(time.perf_counter() - t)
+                    if status != 200:
+                        errors.append(str(status))  # 429s would mean the rate limit is on
+                    else:
+                        states.add(json.loads(body)["state"])
+                except (OSError, asyncio.IncompleteReadError, TimeoutError) as exc:
+                    errors.append(type(exc).__name__)
+                    writer.close()
+                    reader, writer = await asyncio.open_connection(host, port)
+                await asyncio.sleep(max(0.0, interval - (time.perf_counter() - t)))
+        finally:
+            writer.close()
 
     async def run() -> None:
-        limits = httpx.Limits(max_connections=pollers, max_keepalive_connections=pollers)
-        async with httpx.AsyncClient(
-            base_url=str(c.base_url), headers=dict(c.headers), timeout=30, limits=limits
-        ) as client:
-            await asyncio.gather(*(poller(client, interval * i / pollers) for i in range(pollers)))
+        await asyncio.gather(*(poller(interval * i / pollers) for i in range(pollers)))
 
     asyncio.run(run())
     c.post(f"/v1/jobs/{job_id}/cancel")

@@ -215,6 +215,15 @@ class JobStore:
         else:
             self._redis(self.live.cache_record, tenant, job_id, raw, ttl=self.CACHE_TTL_S)
 
+    @staticmethod
+    def servable_copy(raw: str | bytes | None, tenant: str) -> JobRecord | None:
+        """The record in a Redis copy when it may answer a poll: the caller's tenant's,
+        and unfinished (a finished job is always read from storage); else None."""
+        if not raw:
+            return None
+        rec = JobRecord.model_validate_json(raw)
+        return rec if rec.tenant == tenant and rec.state not in TERMINAL else None
+
     def get_for_poll(self, tenant: str, job_id: str) -> JobRecord | None:
         """:meth:`get`, served from the Redis copy while the job is unfinished.
 
@@ -223,11 +232,9 @@ class JobStore:
         (then copied for the next polls). The copy's key holds the tenant."""
         if not valid_job_id(job_id) or self.live is None:
             return self.get(tenant, job_id)
-        raw = self._redis(self.live.cached_record, tenant, job_id)
-        if raw:
-            rec = JobRecord.model_validate_json(raw)
-            if rec.tenant == tenant and rec.state not in TERMINAL:
-                return rec
+        rec = self.servable_copy(self._redis(self.live.cached_record, tenant, job_id), tenant)
+        if rec is not None:
+            return rec
         rec = self.get(tenant, job_id)
         if rec is not None and rec.state not in TERMINAL:
             self._mirror(tenant, job_id, rec.model_dump_json(indent=1))

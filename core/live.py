@@ -21,26 +21,56 @@ class Live:
         self.r = client
         self.p = prefix
 
+    #: seconds; a Redis that stops answering fails a call instead of hanging it
+    SOCKET_TIMEOUT_S = 5
+    CONNECT_TIMEOUT_S = 3
+
     @classmethod
     def from_settings(cls, settings) -> Live:
         client = redis.Redis.from_url(
-            settings.redis_url, socket_timeout=5, socket_connect_timeout=3, decode_responses=True
+            settings.redis_url,
+            socket_timeout=cls.SOCKET_TIMEOUT_S,
+            socket_connect_timeout=cls.CONNECT_TIMEOUT_S,
+            decode_responses=True,
         )
         return cls(client, settings.redis_prefix)
 
+    def async_client(self, settings) -> redis.asyncio.Redis:
+        """An asyncio client of the same Redis and timeouts, for the API's hot reads
+        (status polls) that must not cost a thread hand-off. Make it inside the
+        serving event loop (the app's lifespan): its connections belong to that loop."""
+        import redis.asyncio
+
+        return redis.asyncio.Redis.from_url(
+            settings.redis_url,
+            socket_timeout=self.SOCKET_TIMEOUT_S,
+            socket_connect_timeout=self.CONNECT_TIMEOUT_S,
+            decode_responses=True,
+        )
+
+    async def poll_view(
+        self, client: redis.asyncio.Redis, tenant: str, job_id: str
+    ) -> tuple[str | None, dict | None]:
+        """One round trip for a status poll: the job's cached record and its progress."""
+        raw, progress = await client.mget(self._rec_key(tenant, job_id), self._progress_key(job_id))
+        return raw, json.loads(progress) if progress else None
+
     # progress ----------------------------------------------------------------
     def set_progress(self, job_id: str, stage: str, fraction: float, *, ttl: int = 86400) -> None:
-        key = f"{self.p}progress:{job_id}"
+        key = self._progress_key(job_id)
         self.r.set(
             key, json.dumps({"stage": stage, "progress": fraction, "at": time.time()}), ex=ttl
         )
 
+    def _progress_key(self, job_id: str) -> str:
+        return f"{self.p}progress:{job_id}"
+
     def get_progress(self, job_id: str) -> dict | None:
-        raw = self.r.get(f"{self.p}progress:{job_id}")
+        raw = self.r.get(self._progress_key(job_id))
         return json.loads(raw) if raw else None
 
     def clear_progress(self, job_id: str) -> None:
-        self.r.delete(f"{self.p}progress:{job_id}")
+        self.r.delete(self._progress_key(job_id))
 
     # cached records of unfinished jobs (status polls without a storage read) --
     def _rec_key(self, tenant: str, job_id: str) -> str:

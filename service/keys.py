@@ -27,6 +27,8 @@ from core.jobs import check_tenant, now_iso
 from core.storage import NotFound, Storage
 
 REGISTRY_KEY = "_system/api-keys.json"
+#: :meth:`KeyRegistry.cached_tenant`'s answer when the registry must be re-read
+STALE = object()
 
 
 def hash_key(key: str) -> str:
@@ -54,14 +56,25 @@ class KeyRegistry:
             return {}
 
     def tenant_for(self, key: str | None) -> str | None:
+        """The key's tenant, or None; may read the registry from storage (blocking)."""
+        cached = self.cached_tenant(key)
+        if cached is not STALE:
+            return cached
+        self._stored = {d: v["tenant"] for d, v in self._load().items()}
+        self._loaded_at = time.monotonic()
+        return self._stored.get(hash_key(key))
+
+    def cached_tenant(self, key: str | None) -> str | None | object:
+        """:meth:`tenant_for` without I/O: the answer while the cached registry is
+        fresh, or :data:`STALE` when only a storage read can tell (the API then
+        calls :meth:`tenant_for` off its event loop)."""
         if not key:
             return None
         digest = hash_key(key)
         if digest in self.seeded:
             return self.seeded[digest]
         if time.monotonic() - self._loaded_at > self.cache_s:
-            self._stored = {d: v["tenant"] for d, v in self._load().items()}
-            self._loaded_at = time.monotonic()
+            return STALE
         return self._stored.get(digest)
 
     def create(self, tenant: str, *, label: str | None = None) -> str:

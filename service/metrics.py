@@ -19,7 +19,7 @@ import threading
 import time
 from collections import Counter as Tally
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.responses import Response
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -99,6 +99,37 @@ class JobCollector:
         yield depth
 
 
+class _Timing:
+    """Request latency by route, and accepted upload bytes. Pure ASGI: Starlette's
+    ``@app.middleware("http")`` wraps every request in a task group and a streamed
+    body copy, a large share of a status poll's cost."""
+
+    def __init__(self, app, *, latency: Histogram, upload: Counter) -> None:
+        self.app, self.latency, self.upload = app, latency, upload
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        status = [500]  # an exception before the response starts is a 500 to the client
+
+        async def send_status(message) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = scope.get("route")  # set by the router on this same scope dict
+            path = getattr(route, "path", None) or "unmatched"
+            method = scope["method"]
+            self.latency.labels(method, path, str(status[0])).observe(time.perf_counter() - t0)
+            if path == "/v1/jobs" and method == "POST" and status[0] == 202:
+                length = next((v for k, v in scope["headers"] if k == b"content-length"), b"0")
+                self.upload.inc(int(length) if length.isdigit() else 0)
+
+
 def install(app: FastAPI) -> None:
     """Add ``GET /metrics`` and the request-timing middleware to ``app``."""
     registry = CollectorRegistry()
@@ -113,18 +144,7 @@ def install(app: FastAPI) -> None:
     )
     registry.register(JobCollector(app))
 
-    @app.middleware("http")
-    async def _timed(request: Request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", None) or "unmatched"
-        latency.labels(request.method, path, str(response.status_code)).observe(
-            time.perf_counter() - t0
-        )
-        if path == "/v1/jobs" and request.method == "POST" and response.status_code == 202:
-            upload.inc(int(request.headers.get("content-length") or 0))
-        return response
+    app.add_middleware(_Timing, latency=latency, upload=upload)
 
     @app.get("/metrics", include_in_schema=False)
     def metrics() -> Response:

@@ -19,6 +19,7 @@ from core.tasks import TASK_RECONSTRUCT, TASK_RECOVER, send_reconstruct
 from core.tempdir import sweep
 
 from .app import celery_app
+from .priority import lower_priority
 from .recovery import Reaper, recover_orphans
 from .runner import run_job
 
@@ -100,7 +101,7 @@ _reaper: Reaper | None = None
 def _lower_priority(**_kw) -> None:
     """Before the pool forks: the worker yields the CPU to the API (GEOLA_WORKER_NICE)."""
     if _settings.worker_nice:
-        os.nice(_settings.worker_nice)
+        lower_priority(_settings.worker_nice)
     sweep(_settings.temp_dir)  # temp folders of workers and APIs that were killed
 
 

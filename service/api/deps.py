@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, Security
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import APIKeyHeader
 
 from core import quotas
@@ -16,8 +17,8 @@ from core.logging import bind
 from core.storage import Storage
 from core.tasks import send_reconstruct
 
-from ..keys import KeyRegistry
-from .limits import check_rate
+from ..keys import STALE, KeyRegistry
+from .limits import check_rate, rate_limited
 
 
 @dataclass
@@ -30,6 +31,7 @@ class Services:
     store: JobStore
     keys: KeyRegistry
     celery: object  # celery.Celery, used to send tasks only
+    aio_redis: object | None = None  # redis.asyncio.Redis for status polls (Live.async_client)
 
     def enqueue(self, tenant: str, job_id: str) -> None:
         self.live.track_active(job_id, tenant)
@@ -37,7 +39,8 @@ class Services:
         send_reconstruct(self.celery, self.settings, tenant, job_id)
 
 
-def get_services(request: Request) -> Services:
+async def get_services(request: Request) -> Services:
+    """Async (as every dependency without I/O): a sync one costs a thread hand-off."""
     return request.app.state.services
 
 
@@ -46,10 +49,15 @@ ServicesDep = Annotated[Services, Depends(get_services)]
 api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="your API key")
 
 
-def get_tenant(
+async def get_tenant(
     services: ServicesDep, key: Annotated[str | None, Security(api_key_header)] = None
 ) -> str:
-    tenant = services.keys.tenant_for(key)
+    """The caller's tenant. Runs on the event loop: the key is looked up in the cached
+    registry, and only a registry re-read or a rate-limit check (Redis) goes to a
+    thread, so a status poll pays no hand-off for its authentication."""
+    tenant = services.keys.cached_tenant(key)
+    if tenant is STALE:
+        tenant = await run_in_threadpool(services.keys.tenant_for, key)
     if tenant is None:
         raise HTTPException(
             status_code=401,
@@ -57,7 +65,8 @@ def get_tenant(
             headers={"WWW-Authenticate": "APIKey"},
         )
     bind(tenant=tenant)  # the request's log lines name it
-    check_rate(services, tenant)  # 429 past the tenant's requests per second
+    if rate_limited(services, tenant):
+        await run_in_threadpool(check_rate, services, tenant)  # 429 past the tenant's rate
     return tenant
 
 

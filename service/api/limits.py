@@ -41,6 +41,12 @@ class LimitExceeded(HTTPException):
         self.code = code
 
 
+def rate_limited(services, tenant: str) -> bool:
+    """Does a rate limit apply to ``tenant`` (a rate and a burst both set)?"""
+    s = services.settings
+    return bool(s.limit(tenant, "rate_limit_rps") and s.limit(tenant, "rate_limit_burst"))
+
+
 def check_rate(services, tenant: str) -> None:
     s = services.settings
     rate, burst = s.limit(tenant, "rate_limit_rps"), s.limit(tenant, "rate_limit_burst")

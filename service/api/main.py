@@ -33,6 +33,7 @@ def make_services(settings: Settings) -> Services:
         store=JobStore(storage, live),
         keys=KeyRegistry(storage, settings.api_keys, cache_s=settings.key_cache_s),
         celery=make_celery(settings),
+        aio_redis=live.async_client(settings),  # made in the lifespan: the serving loop's
     )
 
 
@@ -46,6 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sweep(temp)  # folders of API/worker processes that died (SIGKILL) with temp files
         process_dir(temp, "api")
         yield
+        await app.state.services.aio_redis.aclose()
 
     app = FastAPIOffline(  # /docs and /redoc with the package's Swagger UI files, no CDN
         title="geola reconstruction service",

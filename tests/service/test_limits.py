@@ -153,8 +153,8 @@ def test_request_id_in_api_logs(limited):
     assert r.headers["X-Request-ID"] == "req-api-123"
     generated = httpx.get(url + "/healthz").headers["X-Request-ID"]
     assert len(generated) == 32
-    bad = httpx.get(url + "/healthz", headers={"X-Request-ID": "a b\x7f"}).headers["X-Request-ID"]
-    assert bad != "a b\x7f" and len(bad) == 32
+    bad = httpx.get(url + "/healthz", headers={"X-Request-ID": "a b;c"}).headers["X-Request-ID"]
+    assert bad != "a b;c" and len(bad) == 32
     time.sleep(0.3)
     lines = [json.loads(x) for x in log.read_text().splitlines() if x.startswith("{")]
     access = [

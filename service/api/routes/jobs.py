@@ -5,12 +5,13 @@ from __future__ import annotations
 import time
 from typing import Annotated
 
+import redis
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, RedirectResponse, Response, StreamingResponse
 
 from core import lifecycle
-from core.jobs import InputFile, JobRecord, JobState, content_type, new_job_id
+from core.jobs import InputFile, JobRecord, JobState, content_type, new_job_id, valid_job_id
 from core.lifecycle import TransitionRefused
 from core.tempdir import process_dir
 
@@ -54,6 +55,7 @@ _FORM_SCHEMA = {
 
 
 def public(services: Services, rec: JobRecord) -> JobPublic:
+    """The record as clients see it, with a running job's progress from Redis."""
     live = None
     if rec.state == JobState.RUNNING:
         try:
@@ -188,8 +190,22 @@ def list_jobs(
     summary="Job status, timings, counts, metrics",
     responses=responses(404),
 )
-def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
-    """An unfinished job is served from its copy in Redis (no storage round trip)."""
+async def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobPublic:
+    """The hot path of every client: an unfinished job is answered on the event loop
+    from its copy in Redis and its progress, read in one round trip; anything else
+    (a finished job, no copy, Redis down) goes to a thread and reads storage."""
+    if services.aio_redis is not None and valid_job_id(job_id):
+        try:
+            raw, progress = await services.live.poll_view(services.aio_redis, tenant, job_id)
+        except redis.RedisError:
+            raw = progress = None  # storage stays the truth
+        rec = services.store.servable_copy(raw, tenant)
+        if rec is not None:
+            return JobPublic.of(rec, live=progress)
+    return await run_in_threadpool(_poll_from_storage, services, tenant, job_id)
+
+
+def _poll_from_storage(services: Services, tenant: str, job_id: str) -> JobPublic:
     rec = services.store.get_for_poll(tenant, job_id)
     if rec is None:
         raise HTTPException(404, f"no job {job_id!r}")
