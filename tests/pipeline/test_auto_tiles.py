@@ -103,3 +103,14 @@ def test_cli_voxel_overrides_the_auto_choice(standins, tmp_path):
     assert main([*args, "--voxel", "1.0"]) == 0
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["plan"]["voxel"] == 1.0 and report["counts"]["tiles"] == 1
+
+
+def test_auto_tiles_keep_the_single_grid_radius_cap_and_widen_the_overlap():
+    from pipeline.tiling.auto import auto_tile_config
+    from pipeline.tiling.plan import overlap_voxels_for, tile_config
+
+    cfg = ReconstructConfig()
+    auto = tile_config(auto_tile_config(cfg))
+    assert auto.sampling.scale_cap == cfg.sampling.scale_cap == 3.0
+    assert tile_config(cfg).sampling.scale_cap == cfg.radius.max_factor  # --voxel tiles
+    assert overlap_voxels_for(auto) == 29 and overlap_voxels_for(cfg) == 14
