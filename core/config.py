@@ -54,7 +54,8 @@ class Settings(OpsSettings, BaseSettings):
     max_upload_bytes: int = 2 * 1024**3
     temp_dir: Path | None = None  # every temp file (core/tempdir.py); None = <tmp>/geola-<uid>
     api_storage_connect_timeout_s: float = 2.0  # the API's storage calls (a hang -> 503)
-    api_storage_read_timeout_s: float = 10.0
+    api_storage_read_timeout_s: float = 3.0  # per socket read: a long download still streams
+    api_storage_max_attempts: int = 2  # a frozen storage -> 503 within about 2 x the timeout
     validate_full_bytes: int = 64 * 1024**2  # larger scans: header + sample at the edge
     validate_concurrency: int = 2  # validations at once per API process (bounds memory)
     upload_part_bytes: int = 16 * 1024**2

@@ -25,6 +25,10 @@ __all__ = ["PointCloud", "PointCloudError", "read_points", "sniff_file", "sniff_
 
 #: Formats ``read_points`` understands (the ``PointCloud.format`` values).
 FORMATS = ("ply", "xyz", "npy", "pcd", "las", "laz", "e57", "kitti-bin")
+#: Fewest usable points a cloud may have (the patch needs > 5 neighbours somewhere).
+#: Here, not in ``pipeline.reconstruct``, so the API's upload check can use it
+#: without importing torch (200 MB and seconds in the API process).
+MIN_POINTS = 10
 
 _TEXT_SUFFIXES = {".xyz", ".txt", ".csv", ".pts", ".asc"}
 _SUFFIX_FORMAT = {

@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from .config import AUTO, Mode, OutlierMode, ReconstructConfig
 from .errors import ReconstructionError
 from .fill import fill_grid, scatter_values
-from .io import PointCloud, PointCloudError, read_points
+from .io import MIN_POINTS, PointCloud, PointCloudError, read_points
 from .jsonutil import jsonable
 from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
@@ -61,8 +61,6 @@ ProgressCallback = Callable[[str, float], None]
 #: UDF written at fine sites that were neither evaluated nor filled (LoSF uses 10);
 #: the extractor treats values this large as "far from the surface".
 FAR = 10.0
-#: Fewest points a cloud may have (the patch needs > 5 neighbours somewhere).
-MIN_POINTS = 10
 # share of the progress bar per stage (read, patch, udf, extract)
 _SPAN = {"read": (0.0, 0.05), "patch": (0.05, 0.2), "udf": (0.2, 0.6), "extract": (0.6, 1.0)}
 

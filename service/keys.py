@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from core.jobs import check_tenant, now_iso
-from core.storage import NotFound, Storage
+from core.storage import NotFound, Storage, TransientStorageError
 
 REGISTRY_KEY = "_system/api-keys.json"
 #: :meth:`KeyRegistry.cached_tenant`'s answer when the registry must be re-read
@@ -60,7 +60,13 @@ class KeyRegistry:
         cached = self.cached_tenant(key)
         if cached is not STALE:
             return cached
-        self._stored = {d: v["tenant"] for d, v in self._load().items()}
+        try:
+            self._stored = {d: v["tenant"] for d, v in self._load().items()}
+        except TransientStorageError:
+            if self._loaded_at < 0:  # never read: nothing to answer with (503)
+                raise
+            # storage hangs or fails: keep the registry last read for another cache_s
+            # rather than make every request wait out the storage timeouts again
         self._loaded_at = time.monotonic()
         return self._stored.get(hash_key(key))
 

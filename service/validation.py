@@ -11,7 +11,7 @@
   the reason if the rest of the file is broken. Text formats that large are only
   sniffed here.
 * Degenerate clouds are refused: fewer usable (finite, distinct) points than the
-  pipeline's minimum (``pipeline.reconstruct.MIN_POINTS``), all points identical,
+  pipeline's minimum (``pipeline.io.MIN_POINTS``), all points identical,
   or a zero extent.
 * A MemoryError while validating is a refusal (never a 500), and at most
   ``concurrency`` validations run at once (:func:`validation_slot`), which bounds
@@ -155,7 +155,7 @@ def check_usable(
 ) -> None:
     """Refuse a cloud the pipeline cannot mesh: fewer usable points than its minimum,
     all points identical, or a zero extent (InvalidUpload with the reason)."""
-    from pipeline.reconstruct import MIN_POINTS
+    from pipeline.io import MIN_POINTS
 
     pts = np.asarray(points, dtype=np.float64)
     pts = pts[np.all(np.isfinite(pts), axis=1)]

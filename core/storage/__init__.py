@@ -37,7 +37,7 @@ def make_storage(settings, *, api: bool = False) -> Storage:
             dict(
                 connect_timeout=settings.api_storage_connect_timeout_s,
                 read_timeout=settings.api_storage_read_timeout_s,
-                max_attempts=2,
+                max_attempts=settings.api_storage_max_attempts,
             )
             if api
             else {}

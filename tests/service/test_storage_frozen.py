@@ -49,7 +49,17 @@ def test_seaweed_sigstop_then_sigcont(service_env, api_keys, tmp_path):
         r = c.get(f"/v1/jobs/{job_id}")  # from the record's copy in Redis
         assert time.monotonic() - t0 < 3.0, "poll hung on frozen storage"
         assert r.status_code == 200 and r.json()["state"] == "queued", r.text
-        # (a job without a copy waits for the API's S3 timeouts, then 503: about 20-30 s)
+        # a job without a copy must read storage: 503 with Retry-After after the API's
+        # short S3 timeouts (2 attempts, 3 s reads: about 9 s measured), never a hang
+        from core.live import Live
+
+        live = Live.from_settings(type("S", (), {"redis_url": env["GEOLA_REDIS_URL"],
+                                                 "redis_prefix": env["GEOLA_REDIS_PREFIX"]}))  # fmt: skip
+        live.drop_record("alpha", job_id)
+        t0 = time.monotonic()
+        r = c.get(f"/v1/jobs/{job_id}")
+        assert time.monotonic() - t0 < 12.0, "poll of an uncopied job hung on frozen storage"
+        assert r.status_code == 503 and "Retry-After" in r.headers, r.text
 
         os.killpg(sw.proc.pid, signal.SIGCONT)
         frozen = False

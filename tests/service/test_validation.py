@@ -181,3 +181,20 @@ def test_validation_slots_bound_concurrency():
     t.join()
     with validation_slot(1, timeout=1):
         pass
+
+
+def test_validation_does_not_import_torch():
+    """The API checks uploads in its own process: importing the reconstruction (torch)
+    there cost 200 MB of API memory and seconds per first upload."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, os; from core.config import get_settings; "
+        "from service.validation import validate_upload; "
+        f"p = {str(SCANS / 'laspy_autzen_trim.laz')!r}; "
+        "validate_upload(get_settings(), p, filename='a.laz', size=os.path.getsize(p)); "
+        "print(sorted(m for m in ('torch', 'open3d') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
