@@ -210,6 +210,11 @@ class RadiusConfig:
     sigma_percentiles: tuple[float, float, float, float] | None = _opt(
         None, "fixed (p10, p40, p60, p90) of sigma instead of the cloud's own (tiles share them)"
     )
+    robust_sigma: bool = _opt(
+        True,
+        "sigma refit without points beyond 2.5 sqrt(l0) of the first plane (stray points "
+        "do not read as curvature); false: the paper's plain PCA",
+    )
 
     def __post_init__(self) -> None:
         for name in ("r0", "s_max", "s_min", "alpha", "beta"):

@@ -51,7 +51,11 @@ def surface_variation(patches: np.ndarray, mask: np.ndarray | None = None) -> np
 
 
 def neighbourhood_variation(
-    points: np.ndarray, neighbours: Neighbours, *, radius: float | np.ndarray
+    points: np.ndarray,
+    neighbours: Neighbours,
+    *,
+    radius: float | np.ndarray,
+    robust: bool = False,
 ) -> np.ndarray:
     """sigma of each query's points within ``radius`` (chunked to bound memory).
 
@@ -61,6 +65,13 @@ def neighbourhood_variation(
     neighbours : Neighbours
         Sorted lists of m queries.
     radius : float or (m,) float
+    robust : bool
+        Refit without the points farther than ``REJECT`` x sqrt(l0) from the first
+        fit's plane. A few stray points (residual outliers beside a surface) make
+        the plain PCA's l0 large, so sigma reads "curved" where the surface is flat
+        and the adaptive radius shrinks exactly where strays need a wide patch to be
+        outvoted; the refit measures the surface. Gaussian noise along the normal
+        stays (2.5 standard deviations keep 98.8 % of it). False: the paper's plain PCA.
 
     Returns
     -------
@@ -83,16 +94,37 @@ def neighbourhood_variation(
         ref = pts[neighbours.index[sl][:, 0].clip(max=len(pts) - 1)]
         p = np.take(pts, ids, axis=0) - np.take(ref, row, axis=0)
         n = len(cnt)
-        s1 = np.stack([np.bincount(row, p[:, i], minlength=n) for i in range(3)], axis=1)
-        s2 = np.empty((n, 3, 3))
-        for i in range(3):
-            for j in range(i, 3):
-                s2[:, i, j] = s2[:, j, i] = np.bincount(row, p[:, i] * p[:, j], minlength=n)
-        safe = np.maximum(cnt, 1)[:, None]
-        mean = s1 / safe
-        cov = s2 / safe[:, :, None] - mean[:, :, None] * mean[:, None, :]
+        mean, cov = _moments(p, row, n, np.ones(len(row)))
+        keep = np.ones(len(row), dtype=bool)
+        for _ in range(ROBUST_PASSES if robust else 0):  # a second pass: strays in pairs
+            lam, vec = np.linalg.eigh(cov)
+            normal = vec[:, :, 0]  # (n, 3): eigenvector of the smallest eigenvalue
+            resid = np.abs(np.einsum("ki,ki->k", p - mean[row], normal[row]))
+            keep &= resid <= REJECT * np.sqrt(np.clip(lam[:, 0], 0.0, None))[row] + 1e-12
+            cnt = np.bincount(row, keep, minlength=n)
+            mean, cov = _moments(p, row, n, keep.astype(np.float64))
         out[sl] = _variation(cov, cnt)
     return out
+
+
+#: ``neighbourhood_variation(robust=True)`` drops points beyond this many sqrt(l0),
+#: in this many refits.
+REJECT = 2.5
+ROBUST_PASSES = 2
+
+
+def _moments(
+    p: np.ndarray, row: np.ndarray, n: int, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean (n, 3) and covariance (n, 3, 3) of the pairs ``p`` grouped by ``row``."""
+    cnt = np.maximum(np.bincount(row, w, minlength=n), 1.0)[:, None]
+    s1 = np.stack([np.bincount(row, w * p[:, i], minlength=n) for i in range(3)], axis=1)
+    s2 = np.empty((n, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            s2[:, i, j] = s2[:, j, i] = np.bincount(row, w * p[:, i] * p[:, j], minlength=n)
+    mean = s1 / cnt
+    return mean, s2 / cnt[:, :, None] - mean[:, :, None] * mean[:, None, :]
 
 
 def _variation(cov: np.ndarray, cnt: np.ndarray) -> np.ndarray:

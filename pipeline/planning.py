@@ -128,7 +128,9 @@ def _coarse_sigma(
     del found
     t_select = time.perf_counter() - t
     t = time.perf_counter()
-    sigma = neighbourhood_variation(pts, nb, radius=np.maximum(scale, cfg.r0))
+    sigma = neighbourhood_variation(
+        pts, nb, radius=np.maximum(scale, cfg.r0), robust=cfg.radius.robust_sigma
+    )
     return (
         coarse,
         nb,

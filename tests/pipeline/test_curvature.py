@@ -53,3 +53,37 @@ def test_masked_points_are_ignored_and_degenerate_is_zero():
     assert surface_variation(p[:, :2])[0] == 0.0
     iso = np.concatenate([np.eye(3), -np.eye(3)])[None]
     np.testing.assert_allclose(surface_variation(iso), 1 / 3)
+
+
+def test_robust_sigma_ignores_strays_and_keeps_curvature_and_noise():
+    """A few strays over a flat sheet read as curvature to the plain PCA (the paper's
+    sigma), not to the refit; a curved cap and Gaussian noise keep their sigma."""
+    rng = np.random.default_rng(3)
+    sheet = np.c_[rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)]
+    strays = np.c_[rng.uniform(-0.8, 0.8, (40, 2)), rng.uniform(0.05, 0.15, 40)]
+    pts = np.concatenate([sheet, strays])
+    q = strays[:, :2]
+    q = np.c_[q, np.zeros(len(q))]  # queries on the sheet, beside each stray
+    nb = gather_neighbours(cKDTree(pts), q, radius=0.2, k=512)
+    plain = neighbourhood_variation(pts, nb, radius=0.2)
+    robust = neighbourhood_variation(pts, nb, radius=0.2, robust=True)
+    assert np.median(plain) > 0.005  # one stray among ~120 points: a p10-p40 "curvature"
+    assert robust.max() < 1e-6  # the sheet's own sigma
+
+    R, r = 1.0, 0.3  # a sphere cap: real curvature is kept
+    v = rng.normal(size=(40000, 3))
+    cap = v / np.linalg.norm(v, axis=1, keepdims=True) * R
+    cq = cap[cap[:, 2] > 0.99][:20]
+    nb = gather_neighbours(cKDTree(cap), cq, radius=r, k=20000)
+    np.testing.assert_allclose(
+        neighbourhood_variation(cap, nb, radius=r, robust=True),
+        neighbourhood_variation(cap, nb, radius=r),
+        rtol=0.15,
+    )
+
+    noisy = sheet + np.c_[np.zeros((4000, 2)), rng.normal(0, 0.01, 4000)]  # noise stays
+    nq = noisy[:50]
+    nb = gather_neighbours(cKDTree(noisy), nq, radius=0.2, k=512)
+    a = neighbourhood_variation(noisy, nb, radius=0.2)
+    b = neighbourhood_variation(noisy, nb, radius=0.2, robust=True)
+    assert 0.8 * a.mean() < b.mean() <= a.mean()
