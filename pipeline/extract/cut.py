@@ -51,7 +51,11 @@ class CutReport:
 
 
 def one_layer(
-    vertices: np.ndarray, faces: np.ndarray, *, settings: CutSettings | None = None
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    settings: CutSettings | None = None,
+    adjacency: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, CutReport]:
     """Choose the faces of one layer of a shrunk double cover.
 
@@ -66,6 +70,8 @@ def one_layer(
     vertices : (v, 3) float
         Shrunk cover, grid-index coordinates.
     faces : (f, 3) int
+    adjacency : (pairs, edge_ids), optional
+        ``face_adjacency(faces)`` when the caller has it.
 
     Returns
     -------
@@ -83,7 +89,7 @@ def one_layer(
     cen = tri.mean(1)
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    pairs_all, edge_ids = face_adjacency(faces)
+    pairs_all, edge_ids = face_adjacency(faces) if adjacency is None else adjacency
     comp = face_components(faces, pairs_all)
     n_comp = int(comp.max()) + 1
     rep.components = n_comp
@@ -166,7 +172,7 @@ def _partners(cen: np.ndarray, nrm: np.ndarray, radius: float) -> np.ndarray:
         k = min(k, len(cen))
         if len(todo) == 0:
             break
-        _, idx = tree.query(c32[todo], k=k, distance_upper_bound=radius)
+        _, idx = tree.query(c32[todo], k=k, distance_upper_bound=radius, workers=-1)
         idx = idx.reshape(len(todo), k)
         ok = idx < len(cen)
         safe = np.where(ok, idx, 0)
@@ -242,11 +248,11 @@ def _cut_layers(
         sink = lp[region]
         sink = np.unique(sink[sink >= 0])
         sink = sink[~in_region[sink]]
-        if len(sink) == 0:
+        sink = sink[~pin[sink]]
+        if len(sink) == 0:  # no twin to pull the other way (or all pinned here)
             fraction *= 1.5
             continue
         in_region[lp[in_region & (lp >= 0)]] = False  # never pin both twins to one side
-        sink = sink[~pin[sink]]
         in_region |= pin
         in_region[sink] = False
         g = maxflow.Graph[float](n, len(a))
@@ -289,6 +295,7 @@ def peel_flaps(
     rings: int = 3,
     sliver_ratio: float = 0.1,
     min_cos: float = 0.5,
+    edge_of_corner: np.ndarray | None = None,
 ) -> np.ndarray:
     """Remove strips of the other layer left along an open boundary by the cut.
 
@@ -301,6 +308,9 @@ def peel_flaps(
     below ``sliver_ratio`` times the longest edge squared): the collapsed
     end of the cover, whose three vertices all lie on the boundary curve.
 
+    ``edge_of_corner`` gives each face side's edge id (``face_edges``'s, of
+    these faces or of a mesh they are a subset of) when the caller has it.
+
     Returns
     -------
     keep : (f,) bool
@@ -309,7 +319,7 @@ def peel_flaps(
     if len(faces) == 0:
         return keep
     # connectivity once; each pass only updates the kept-face mask
-    _, eoc, _ = face_edges(faces)
+    eoc = face_edges(faces)[1] if edge_of_corner is None else edge_of_corner
     pairs, _ = face_adjacency(faces, eoc)
     m = len(faces)
     adj = sparse.coo_matrix(

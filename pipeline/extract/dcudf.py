@@ -26,7 +26,9 @@ from pipeline.extract.optimise import ShrinkSchedule, shrink_cover
 from pipeline.extract.topology import (
     compact,
     drop_non_manifold_edges,
+    face_adjacency,
     face_components,
+    face_edges,
     split_non_manifold_vertices,
 )
 
@@ -173,7 +175,7 @@ def extract_mesh(
             cpu[k] = cpu.get(k, 0.0) + v
         kept = len(faces) / max(info["cover_faces"], 1)
         tried.append({"iso": level, "kept_fraction": round(kept, 4)})
-        if not cut or MIN_KEPT_FRACTION <= kept <= MAX_KEPT_FRACTION:
+        if not cut or _kept_ok(kept):
             info["cut_ok"] = True
             break
         if best is None or kept > best[0]:
@@ -236,15 +238,11 @@ def _cover_shrink_cut(
         fld = GridField(block, lo_i, device=dev, kind=schedule.interpolation)
     else:
         fld = CallableField(field, lo=lo, h=h, device=dev)
-    x = shrink_cover(
-        verts, faces, fld, schedule=schedule, device=dev, progress=lambda f: report(0.05 + 0.8 * f)
-    )
-    timings["optimise"] = time.perf_counter() - t0
-    cpu["optimise"], c0 = time.process_time() - c0, time.process_time()
-
-    t0 = time.perf_counter()
-    cover_faces = faces
-    kept_mask = np.ones(len(cover_faces), bool)
+    # the cover's connectivity, shared by the shrinking and the cut
+    edges, eoc, _ = face_edges(faces)
+    pairs, edge_ids = face_adjacency(faces, eoc)
+    shrunk: dict = {}
+    state: dict = {}
     info: dict = {
         "iso": iso,
         "grid": int(v.shape[0]),
@@ -254,26 +252,55 @@ def _cover_shrink_cut(
         "cover_faces": len(faces),
         "cut": bool(cut),
     }
-    if cut:
-        keep, rep = one_layer(x, faces, settings=cut_settings)
-        rows = np.flatnonzero(keep)
-        rows = rows[peel_flaps(x, faces[rows])]
-        kept_mask = np.zeros(len(cover_faces), bool)
-        kept_mask[rows] = True
-        faces = cover_faces[kept_mask]
-        info.update(
-            components=rep.components,
-            sausages=rep.sausages,
-            shell_pairs=rep.shell_pairs,
-            unpaired=rep.unpaired,
-            cut_imbalance=[round(v_, 4) for v_ in rep.imbalance],
-            cut_retries=rep.retries,
-            restored_faces=rep.restored,
+    timings["optimise"] = timings["cut"] = cpu["optimise"] = cpu["cut"] = 0.0
+    while True:
+        x = shrink_cover(
+            verts,
+            faces,
+            fld,
+            schedule=schedule,
+            device=dev,
+            progress=lambda f: report(0.05 + 0.8 * f),
+            topology=(edges, pairs, edge_ids),
+            stats=shrunk,
+            state=state,
         )
-    timings["cut"] = time.perf_counter() - t0
-    cpu["cut"] = time.process_time() - c0
+        timings["optimise"] += time.perf_counter() - t0
+        cpu["optimise"] += time.process_time() - c0
+        c0, t0 = time.process_time(), time.perf_counter()
+        info["shrink_iterations"] = shrunk.get("iterations")
+        kept_mask = np.ones(len(faces), bool)
+        if cut:
+            keep, rep = one_layer(x, faces, settings=cut_settings, adjacency=(pairs, edge_ids))
+            rows = np.flatnonzero(keep)
+            rows = rows[peel_flaps(x, faces[rows], edge_of_corner=eoc[rows])]
+            kept_mask = np.zeros(len(faces), bool)
+            kept_mask[rows] = True
+            info.update(
+                components=rep.components,
+                sausages=rep.sausages,
+                shell_pairs=rep.shell_pairs,
+                unpaired=rep.unpaired,
+                cut_imbalance=[round(v_, 4) for v_ in rep.imbalance],
+                cut_retries=rep.retries,
+                restored_faces=rep.restored,
+            )
+        timings["cut"] += time.perf_counter() - t0
+        cpu["cut"] += time.process_time() - c0
+        c0, t0 = time.process_time(), time.perf_counter()
+        if not cut or _kept_ok(kept_mask.mean()) or state["iterations"] >= schedule.iterations:
+            break
+        # the cut failed on the cover shrunk until it converged: the rest of
+        # the schedule (from where it stopped, not from the start) and cut again
+        # before this level is given up
+        info["resumed_from"] = state["iterations"]
     report(0.95)
-    return x, faces, cover_faces[~kept_mask], timings, cpu, info
+    return x, faces[kept_mask], faces[~kept_mask], timings, cpu, info
+
+
+def _kept_ok(kept: float) -> bool:
+    """Whether a cut keeping this fraction of the cover's faces kept one layer."""
+    return MIN_KEPT_FRACTION <= kept <= MAX_KEPT_FRACTION
 
 
 class _Progress:

@@ -64,14 +64,15 @@ class GridField:
         self._cub = torch.as_tensor(sq.astype(np.float32, copy=False).ravel(), device=device)
         a, b, c = self.shape
         self._strides = torch.tensor([b * c, c, 1], dtype=torch.int64, device=device)
+        # a stencil is 16 (cubic) or 4 (linear) runs of 4 or 2 sites contiguous
+        # along z: the tables are also viewed as overlapping runs, so a gather
+        # moves a run per index (a quarter or half of the indices to build)
         o = torch.arange(4, device=device)
-        self._off64 = (o[:, None, None] * b * c + o[None, :, None] * c + o[None, None, :]).reshape(
-            -1
-        )
+        self._off64 = (o[:, None] * b * c + o[None, :] * c).reshape(-1)
         o2 = torch.arange(2, device=device)
-        self._off8 = (
-            o2[:, None, None] * b * c + o2[None, :, None] * c + o2[None, None, :]
-        ).reshape(-1)
+        self._off8 = (o2[:, None] * b * c + o2[None, :] * c).reshape(-1)
+        self._lin_runs = self._lin.as_strided((self._lin.numel() - 1, 2), (1, 1))
+        self._cub_runs = self._cub.as_strided((self._cub.numel() - 3, 4), (1, 1))
         self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         hi = torch.tensor(self.shape, dtype=torch.float32, device=device) - 1.0
         self._lo = torch.full((3,), float(_PAD), device=device)
@@ -80,13 +81,13 @@ class GridField:
     def _gather(
         self, table: torch.Tensor, offsets: torch.Tensor, base: torch.Tensor, slot: str | None
     ) -> torch.Tensor:
-        """Stencil values (m, len(offsets)); with ``slot``, re-gathered only where the cell changed.
+        """Stencil values (m, len(offsets), run); with ``slot``, re-gathered only where the cell changed.
 
         Vertices cross cell borders rarely once the cover has moved in, so
         keeping each point's stencil from the previous call saves most gathers.
         """
         cached = self._cache.get(slot) if slot is not None else None
-        if cached is None or cached[0].shape != base.shape or cached[1].shape[1] != len(offsets):
+        if cached is None or cached[1].shape != (len(base), len(offsets), table.shape[1]):
             vals = table[base[:, None] + offsets]
             if slot is not None:
                 self._cache[slot] = (base.clone(), vals)
@@ -115,7 +116,7 @@ class GridField:
         f = torch.floor(p)
         t = p - f
         base = (f.long() * self._strides).sum(1)
-        v = self._gather(self._lin, self._off8, base, slot).view(-1, 2, 2, 2)
+        v = self._gather(self._lin_runs, self._off8, base, slot).view(-1, 2, 2, 2)
         tx, ty, tz = t[:, 0, None], t[:, 1, None, None], t[:, 2, None, None]
         # value and z-derivative at the four (x, y) edges, then y, then x: lerps
         vz = torch.lerp(v[..., 0], v[..., 1], tz)  # (m, 2, 2)
@@ -137,7 +138,7 @@ class GridField:
         f = torch.floor(p)
         t = p - f
         base = ((f.long() - 1) * self._strides).sum(1)
-        c = self._gather(self._cub, self._off64, base, slot).view(-1, 4, 4, 4)
+        c = self._gather(self._cub_runs, self._off64, base, slot).view(-1, 4, 4, 4)
         w, dw = KINDS[self.kind](t)  # (m, 3, 4) each
         wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
         dwx, dwy, dwz = dw[:, 0], dw[:, 1], dw[:, 2]

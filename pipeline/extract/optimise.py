@@ -41,6 +41,12 @@ class ShrinkSchedule:
     takes over at ``cubic_from`` for accuracy. A last stage of
     ``normal_iterations`` drops the Laplacian and penalises tangential motion of
     the face centroids, so faces settle along their normals only.
+
+    The first stage stops early once converged: every ``check_every``
+    iterations (after the warm-up) the fraction of vertices whose last step
+    exceeded ``tolerance`` is measured, and below ``converged_fraction`` the
+    remaining iterations (whose steps the decay makes smaller still) are
+    skipped; ``converged_fraction = 0`` runs them all.
     """
 
     iterations: int = 60
@@ -58,6 +64,9 @@ class ShrinkSchedule:
     interpolation: str = "catmull-rom"
     projections: int = 2
     unfold_passes: int = 3
+    tolerance: float = 0.01
+    converged_fraction: float = 0.01
+    check_every: int = 5
 
     def __post_init__(self) -> None:
         for name in (
@@ -73,6 +82,10 @@ class ShrinkSchedule:
                 raise ValueError(f"ShrinkSchedule.{name} must be >= 0, got {getattr(self, name)}")
         if self.lr <= 0 or self.normal_lr < 0:
             raise ValueError("ShrinkSchedule learning rates must be positive")
+        if self.check_every < 1 or self.tolerance < 0 or not 0 <= self.converged_fraction < 1:
+            raise ValueError(
+                "ShrinkSchedule needs check_every >= 1, tolerance >= 0, converged_fraction in [0, 1)"
+            )
 
 
 def shrink_cover(
@@ -83,6 +96,9 @@ def shrink_cover(
     schedule: ShrinkSchedule | None = None,
     device: torch.device,
     progress: Callable[[float], None] | None = None,
+    topology: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    stats: dict | None = None,
+    state: dict | None = None,
 ) -> np.ndarray:
     """Move the cover's vertices onto the zero set of ``field``.
 
@@ -97,6 +113,18 @@ def shrink_cover(
     device : torch.device
     progress : callable, optional
         Called with the fraction done (0..1); may raise to abort.
+    topology : (edges, pairs, edge_ids), optional
+        ``face_edges(faces)[0]`` and ``face_adjacency(faces)`` when the caller
+        has them (the cut needs them too): not computed again.
+    stats : dict, optional
+        Filled with ``iterations`` (run; fewer than scheduled when the cover
+        converged, see :class:`ShrinkSchedule`).
+    state : dict, optional
+        Where the first stage ended (positions, moments, iteration) is kept
+        here; given again (same cover and field), the first stage resumes from
+        there and runs the rest of the schedule without the convergence stop,
+        ending exactly where an uninterrupted run ends (what a caller whose
+        cut failed on the early result does before trying another level).
 
     Returns
     -------
@@ -107,7 +135,11 @@ def shrink_cover(
     nv, nf = len(vertices), len(faces)
     x = torch.as_tensor(vertices, dtype=torch.float32, device=device).clone()
     fc = torch.as_tensor(faces, dtype=torch.int64, device=device)
-    edges, _, _ = face_edges(faces)
+    pairs = None
+    if topology is None:
+        edges, eoc, _ = face_edges(faces)
+    else:
+        edges, pairs, _ = topology
     # mean of the neighbours (uniform Laplacian) and face centroids as CSR
     # matrices: one sparse product each, several times faster than gather + index_add
     src = np.r_[edges[:, 0], edges[:, 1]]
@@ -118,7 +150,10 @@ def shrink_cover(
     to_centroid = _csr(rows, faces.ravel(), np.full(3 * nf, 1 / 3), (nf, nv), device)
     # scatter of face gradients to vertices: V/(3F) sum over the vertex's faces
     from_faces = _csr(faces.ravel(), rows, np.full(3 * nf, nv / (3.0 * nf)), (nv, nf), device)
-    w = _laplacian_weights(x, fc)[:, None]
+    resume = state is not None and "x" in state
+    if resume:
+        x = state["x"].clone()
+    w = _laplacian_weights(x, fc)[:, None] if not resume else state["w"]
 
     def neighbour_mean(z: torch.Tensor) -> torch.Tensor:
         return neighbours @ z
@@ -126,21 +161,30 @@ def shrink_cover(
     def scatter_faces(gf: torch.Tensor) -> torch.Tensor:
         return from_faces @ gf
 
-    m1 = torch.zeros_like(x)
-    m2 = torch.zeros(nv, 1, device=device)
+    m1 = torch.zeros_like(x) if not resume else state["m1"].clone()
+    m2 = torch.zeros(nv, 1, device=device) if not resume else state["m2"].clone()
     total = s.iterations + s.normal_iterations
-    step = 0
+    step = 0 if not resume else state["step"]
+    first = 0 if not resume else state["iterations"]
 
-    def adam(g: torch.Tensor, lr: float) -> None:
-        # VectorAdam with the bias corrections folded into the step size
+    def adam(g: torch.Tensor, lr: float, *, moving: bool = False) -> float | None:
+        # VectorAdam with the bias corrections folded into the step size; with
+        # ``moving``, the fraction of vertices that moved more than the tolerance
         nonlocal step
         step += 1
         m1.lerp_(g, 1 - s.beta1)
         m2.lerp_((g * g).sum(1, keepdim=True), 1 - s.beta2)
         scale = lr * math.sqrt(1 - s.beta2**step) / (1 - s.beta1**step)
-        x.addcdiv_(m1, m2.sqrt().add_(1e-12), value=-scale)
+        den = m2.sqrt().add_(1e-12)
+        x.addcdiv_(m1, den, value=-scale)
+        if not moving:
+            return None
+        far = m1.norm(dim=1) > (s.tolerance / scale) * den[:, 0]
+        return float(far.sum()) / max(nv, 1)
 
-    for it in range(s.iterations):
+    done = s.iterations
+    converge = s.converged_fraction > 0 and not resume
+    for it in range(first, s.iterations):
         fine = s.cubic_from is not None and it >= s.cubic_from
         evaluate = field.cubic if fine else field.linear
         _, g = evaluate(x, slot="vertices")
@@ -150,9 +194,17 @@ def shrink_cover(
         lx = x - neighbour_mean(x)
         y = w * lx
         g = g + (2.0 * s.laplacian) * (y - neighbour_mean(y))
-        adam(g, _lr(it, s))
+        check = converge and it >= s.warmup and (it + 1) % s.check_every == 0
+        moving = adam(g, _lr(it, s), moving=check)
         if progress is not None:
             progress((it + 1) / total)
+        if moving is not None and moving < s.converged_fraction:
+            done = it + 1  # converged: the rest of the schedule would move nothing
+            break
+    if stats is not None:
+        stats["iterations"] = done
+    if state is not None:
+        state.update(x=x.clone(), m1=m1.clone(), m2=m2.clone(), w=w, step=step, iterations=done)
 
     if s.normal_iterations:
         c0 = to_centroid @ x
@@ -179,13 +231,16 @@ def shrink_cover(
         u, g = field.cubic(x, slot="vertices")
         x.sub_(g * (u / (g * g).sum(1).clamp(min=0.25))[:, None])
     if s.unfold_passes:
-        _unfold(x, faces, field, neighbour_mean, passes=s.unfold_passes)
+        if pairs is None:
+            pairs = face_adjacency(faces, eoc)[0]
+        _unfold(x, faces, pairs, field, neighbour_mean, passes=s.unfold_passes)
     return x.double().cpu().numpy()
 
 
 def _unfold(
     x: torch.Tensor,
     faces: np.ndarray,
+    pairs: np.ndarray,
     field: Field,
     neighbour_mean: Callable[[torch.Tensor], torch.Tensor],
     *,
@@ -199,7 +254,6 @@ def _unfold(
     a flip (a face on the fold of an open boundary opposes one at most); its
     vertices move to their neighbours' mean and are projected again.
     """
-    pairs, _ = face_adjacency(faces)
     pa = torch.as_tensor(pairs[:, 0], device=x.device)
     pb = torch.as_tensor(pairs[:, 1], device=x.device)
     fc = torch.as_tensor(faces, device=x.device)

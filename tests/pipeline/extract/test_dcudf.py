@@ -227,3 +227,86 @@ def test_invalid_input() -> None:
         extract_mesh(good, S.BOUNDS, device="tpu")
     with pytest.raises(RuntimeError, match="nothing to extract"):
         extract_mesh(np.full((16, 16, 16), 10.0), S.BOUNDS)
+
+
+def test_shrinking_stops_on_convergence() -> None:
+    """The first stage ends once almost no vertex moves (issue 15); the mesh is as
+    accurate as with the whole schedule, and ``converged_fraction=0`` runs it all."""
+    from pipeline.extract import ShrinkSchedule
+
+    n = 64
+    shape = S.sphere()
+    early = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu")
+    full = extract_mesh(
+        S.grid(shape, n), S.BOUNDS, device="cpu", schedule=ShrinkSchedule(converged_fraction=0)
+    )
+    assert early.info["shrink_iterations"] < ShrinkSchedule().iterations
+    assert full.info["shrink_iterations"] == ShrinkSchedule().iterations
+    _check(shape, early, n)
+    h = 1.0 / (n - 1)
+    d_early = shape.distance(early.vertices).mean() / h
+    d_full = shape.distance(full.vertices).mean() / h
+    assert d_early < d_full + 0.005
+    with pytest.raises(ValueError, match="check_every"):
+        ShrinkSchedule(check_every=0)
+
+
+def test_grid_field_runs_match_site_gathers() -> None:
+    """The stencils gathered as runs along z equal the interpolants written out."""
+    from pipeline.extract.interpolate import GridField
+
+    rng = np.random.default_rng(0)
+    u = rng.random((9, 10, 11)).astype(np.float32)
+    f = GridField(u, np.zeros(3, int), device=torch.device("cpu"))
+    x = torch.as_tensor(rng.random((50, 3)) * [7, 8, 9] + 0.5, dtype=torch.float32)
+    val, grad = f.linear(x)
+    i = np.floor(x.numpy()).astype(int)
+    t = x.numpy() - i
+    ref = np.zeros(len(x))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (
+                    np.where(dx, t[:, 0], 1 - t[:, 0])
+                    * np.where(dy, t[:, 1], 1 - t[:, 1])
+                    * np.where(dz, t[:, 2], 1 - t[:, 2])
+                )
+                ref += w * u[i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz]
+    assert np.allclose(val.numpy(), ref, atol=1e-5)
+    # Catmull-Rom reproduces d^2 of a linear field exactly: sqrt gives it back
+    a = np.arange(9, dtype=np.float32)[:, None, None] * np.ones((9, 10, 11), np.float32) + 1
+    g = GridField(a, np.zeros(3, int), device=torch.device("cpu"))
+    xs = torch.as_tensor(rng.random((50, 3)) * [4, 5, 6] + 2, dtype=torch.float32)
+    v2, g2 = g.cubic(xs, slot="p")
+    assert np.allclose(v2.numpy(), xs[:, 0].numpy() + 1, atol=1e-3)
+    assert np.allclose(g2.numpy(), [[1, 0, 0]] * 50, atol=1e-3)
+    v3, _ = g.cubic(xs + 0.3, slot="p")  # the slot's cache re-gathers moved stencils
+    assert np.allclose(v3.numpy(), xs[:, 0].numpy() + 1.3, atol=1e-3)
+
+
+def test_resumed_shrinking_ends_where_a_whole_run_ends() -> None:
+    """A cut that fails on the early-stopped cover resumes the schedule where it
+    stopped (issue 15: a retry reuses the work done): same positions as a run of
+    the whole schedule."""
+    from pipeline.extract import ShrinkSchedule
+    from pipeline.extract.cover import double_cover
+    from pipeline.extract.interpolate import GridField
+    from pipeline.extract.optimise import shrink_cover
+
+    n = 48
+    h = 1.0 / (n - 1)
+    v = S.grid(S.sphere(0.3), n) / h
+    verts, faces = double_cover(v, 1.2)
+    dev = torch.device("cpu")
+    field = GridField(v, np.zeros(3, int), device=dev)
+    state: dict = {}
+    stats: dict = {}
+    shrink_cover(verts, faces, field, device=dev, state=state, stats=stats)
+    assert stats["iterations"] < ShrinkSchedule().iterations
+    resumed = shrink_cover(verts, faces, field, device=dev, state=state, stats=stats)
+    assert stats["iterations"] == ShrinkSchedule().iterations
+    field = GridField(v, np.zeros(3, int), device=dev)
+    whole = shrink_cover(
+        verts, faces, field, device=dev, schedule=ShrinkSchedule(converged_fraction=0)
+    )
+    assert np.allclose(resumed, whole, atol=1e-5)
