@@ -151,6 +151,11 @@ class SamplingConfig:
         "max_resolution grid, reconstruct in tiles of max_resolution at the finest voxel "
         "that needs at most this many tiles (0: never tile)",
     )
+    max_auto_cost: float = _opt(
+        2.0,
+        "automatic tiles: the voxel occupies at most this many times the voxels the points "
+        "occupy on one max_resolution grid (the work grows with them)",
+    )
     min_neighbours: int = _opt(5, "a query needs more than this many points within r0 (LoSF: 5)")
     gather_k: int = _opt(256, "nearest points gathered per query (patches subsample them)")
     refine_threshold: float | None = _opt(
@@ -178,6 +183,9 @@ class SamplingConfig:
         m = self.max_auto_tiles
         if isinstance(m, bool) or not isinstance(m, int) or m < 0:
             _fail("max_auto_tiles", m, "an integer >= 0 (0: never tile)")
+        c = self.max_auto_cost
+        if isinstance(c, bool) or not isinstance(c, int | float) or not (1 <= c < math.inf):
+            _fail("max_auto_cost", c, "a finite number >= 1")
         if not isinstance(self.min_neighbours, int) or self.min_neighbours < 0:
             _fail("min_neighbours", self.min_neighbours, "an integer >= 0")
         if not isinstance(self.gather_k, int) or self.gather_k < self.min_neighbours + 1:

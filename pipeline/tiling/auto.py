@@ -16,13 +16,17 @@ lattice of the data's voxel, but bounded:
   stay on one grid);
 - at most ``sampling.max_auto_tiles`` occupied tiles: a KITTI sweep's median
   spacing is set by the dense rings near the sensor (the far rings are ten
-  times sparser), and its voxel would need hundreds of tiles. The voxel is
-  the finest, from the data's up in steps of :data:`VOXEL_STEP`, whose plan
-  puts points in at most that many tiles.
+  times sparser), and its voxel would need hundreds of tiles;
+- at most ``sampling.max_auto_cost`` times the lattice cells one grid's
+  points occupy (:func:`occupied_voxels`: the work follows them).
+
+The voxel is the finest, from the data's up in steps of :data:`VOXEL_STEP`,
+within both caps.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +42,7 @@ __all__ = [
     "auto_tile_config",
     "choose_tiling",
     "occupied_tiles",
+    "occupied_voxels",
 ]
 
 #: Tile only when the voxel becomes at least this much finer than one grid's.
@@ -59,6 +64,7 @@ class AutoTiling:
     grid_voxel: float  #: one max_resolution grid's voxel over the whole cloud
     resolution: int  #: one tile's grid
     reason: str
+    cost: float = 1.0  #: occupied voxels over one grid's (max_auto_cost)
     config: ReconstructConfig | None = None  #: what the tiles run (auto_tile_config)
 
     def as_dict(self) -> dict[str, Any]:
@@ -69,7 +75,18 @@ class AutoTiling:
             "data_voxel": self.data_voxel,
             "grid_voxel": self.grid_voxel,
             "tile_resolution": self.resolution,
+            "cost": self.cost,
         }
+
+
+def occupied_voxels(points: np.ndarray, voxel: float) -> int:
+    """Cells of a ``voxel`` lattice that hold a point: the surface's size in
+    voxels, which the work of a run follows (sparse rings: the points', not the
+    area's). Automatic tiles: measured run time 2.9x one grid at 1.96x these
+    (Autzen, 3 tiles), 3.6x at 1.85x (KITTI, 6 tiles), 8.7x at 3.1x (Autzen, 6)."""
+    cell = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    return int(len(np.unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2])))
 
 
 def occupied_tiles(points: np.ndarray, voxel: float, config: ReconstructConfig) -> tuple[int, Any]:
@@ -111,20 +128,24 @@ def choose_tiling(
     overlap = overlap_voxels_for(tcfg)
     if resolution - 2 - 2 * (overlap + MARGIN_VOXELS) <= 2 * overlap:
         return None  # a tile of this grid is all overlap (plan_tiles refuses it)
+    max_cost = config.sampling.max_auto_cost
+    one_grid = occupied_voxels(pts, grid_voxel)
     voxel = data_voxel
     while voxel * TILE_GAIN <= grid_voxel:
         n, plan = occupied_tiles(pts, voxel, tcfg)
-        if n <= cap:
+        cost = occupied_voxels(pts, voxel) / one_grid if n <= cap else math.inf
+        if n <= cap and cost <= max_cost:
             capped = voxel > data_voxel
             reason = (
                 f"tiled: the data supports voxel {data_voxel:.4g}, max_resolution "
                 f"{resolution} gives {grid_voxel:.4g} over the cloud; "
                 + (
-                    f"voxel {voxel:.4g}, the finest within max_auto_tiles {cap}: "
+                    f"voxel {voxel:.4g}, the finest within max_auto_tiles {cap} and "
+                    f"max_auto_cost {max_cost:g}: "
                     if capped
                     else f"voxel {voxel:.4g}: "
                 )
-                + f"{n} tiles of {resolution}"
+                + f"{n} tiles of {resolution}, {cost:.2f}x one grid's occupied voxels"
             )
             return AutoTiling(
                 voxel=float(voxel),
@@ -134,6 +155,7 @@ def choose_tiling(
                 grid_voxel=float(grid_voxel),
                 resolution=int(resolution),
                 reason=reason,
+                cost=float(cost),
                 config=auto_tile_config(config),
             )
         voxel *= VOXEL_STEP

@@ -51,7 +51,8 @@ def _cfg(**kw) -> ReconstructConfig:
 
 
 def test_auto_grid_past_the_cap_goes_tiled_and_says_so(standins):
-    res = R.reconstruct(_cloud(_sheet()), _cfg(max_auto_tiles=4))
+    # the cost cap (occupied voxels over one grid's) raised: the tile cap bites
+    res = R.reconstruct(_cloud(_sheet()), _cfg(max_auto_tiles=4, max_auto_cost=10))
     g = res.report["grid"]
     assert g["tiled"] is True and g["resolution"] == "auto"
     assert g["reason"].startswith("tiled: the data supports voxel")
@@ -60,6 +61,7 @@ def test_auto_grid_past_the_cap_goes_tiled_and_says_so(standins):
     assert g["tile_resolution"] == g["resolution_used"] == MAX_RES
     # the finest voxel within the cap: coarser than the data's, finer than one grid
     assert g["data_voxel"] <= g["voxel"] <= g["grid_voxel"] / TILE_GAIN
+    assert 1 < g["cost"] <= 10 and "max_auto_cost 10" in g["reason"]
     plan = res.report["tiling"]["plan"]
     assert plan["voxel"] == pytest.approx(g["voxel"]) and plan["resolution"] == MAX_RES
     assert res.report["counts"]["tiles"] == g["tiles"]
@@ -76,9 +78,9 @@ def test_auto_grid_past_the_cap_goes_tiled_and_says_so(standins):
 
 def test_given_resolution_or_no_tiles_keep_one_grid(standins):
     cloud = _cloud(_sheet())
-    given = R.reconstruct(cloud, _cfg(resolution=MAX_RES, max_auto_tiles=4))
+    given = R.reconstruct(cloud, _cfg(resolution=MAX_RES, max_auto_tiles=4, max_auto_cost=10))
     assert given.report["grid"]["reason"] == "given" and "tiling" not in given.report
-    off = R.reconstruct(cloud, _cfg(max_auto_tiles=0))
+    off = R.reconstruct(cloud, _cfg(max_auto_tiles=0, max_auto_cost=10))
     assert "tiling" not in off.report and off.report["grid"]["resolution_used"] == MAX_RES
     assert off.report["grid"]["reason"].startswith(f"the maximum ({MAX_RES})")
 
@@ -86,20 +88,24 @@ def test_given_resolution_or_no_tiles_keep_one_grid(standins):
 def test_no_tiles_when_the_gain_is_small_or_the_grid_too_coarse_for_tiles():
     pts = _sheet() + OFFSET
     h = Grid.for_resolution(MAX_RES).h * 30.0 / 1.0  # about one grid's voxel, metres
-    cfg = _cfg()
+    cfg = _cfg(max_auto_cost=10)
     assert choose_tiling(pts, data_voxel=h / 1.2, grid_voxel=h, config=cfg) is None
     assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=cfg) is not None
+    # the cost cap: any finer voxel occupies more cells than one grid's
+    assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=_cfg(max_auto_cost=1)) is None
     small = ReconstructConfig.from_flat(max_resolution=96)  # a 96 tile is nearly all overlap
     assert choose_tiling(pts, data_voxel=h / 3, grid_voxel=h, config=small) is None
     with pytest.raises(ConfigError, match="max_auto_tiles"):
         ReconstructConfig.from_flat(max_auto_tiles=-1)
+    with pytest.raises(ConfigError, match="max_auto_cost"):
+        ReconstructConfig.from_flat(max_auto_cost=0.5)
 
 
 def test_cli_voxel_overrides_the_auto_choice(standins, tmp_path):
     np.save(tmp_path / "sheet.npy", _sheet() + OFFSET)
     out = tmp_path / "m.ply"
     args = ["reconstruct", str(tmp_path / "sheet.npy"), "-o", str(out), "--quiet"]
-    args += ["--max-resolution", str(MAX_RES), "--device", "cpu", "--max-auto-tiles", "4"]
+    args += ["--max-resolution", str(MAX_RES), "--device", "cpu", "--max-auto-cost", "10"]
     assert main([*args, "--voxel", "1.0"]) == 0
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["plan"]["voxel"] == 1.0 and report["counts"]["tiles"] == 1
