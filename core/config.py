@@ -68,7 +68,7 @@ class Settings(OpsSettings, BaseSettings):
 
     # reconstruction defaults
     default_mode: Mode = Mode.ADAPTIVE  # the pipeline's modes
-    default_resolution: int = 256
+    default_resolution: int | str = "auto"  # the library's default: the grid from the data
     max_resolution: int = 512
     device: str = "auto"
     weights: str | None = None
@@ -101,7 +101,9 @@ class Settings(OpsSettings, BaseSettings):
                 if val in ("changethis",):
                     raise ValueError(f"GEOLA_{name.upper()} must be changed from {val!r}")
         try:  # the pipeline's rule, so a job that takes the default runs
-            check_resolution(self.default_resolution, maximum=self.max_resolution)
+            self.default_resolution = check_resolution(
+                self.default_resolution, maximum=self.max_resolution, allow_auto=True
+            )
         except ConfigError as exc:
             raise ValueError(f"GEOLA_DEFAULT_RESOLUTION: {exc}") from None
         if self.visibility_timeout_s <= self.job_time_limit_s:

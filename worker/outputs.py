@@ -21,12 +21,20 @@ from core.jobs import Artifact, JobRecord, content_type
 from pipeline.config import OPTIONS, ReconstructConfig
 from pipeline.jsonutil import jsonable
 
+#: pipeline options the API writes into a record itself (never a client's):
+#: ``max_resolution``, the service's cap on the grid "auto" may pick
+SERVICE_SET = frozenset({"max_resolution"})
+
 
 def job_config(rec: JobRecord, settings: Any) -> ReconstructConfig:
     """The pipeline config of a job: its public options (mode and resolution, or
     the service's defaults) on this worker's device and weights. Tiling-only
     options (voxel, tile_meshes) are not pipeline options and stay out."""
-    flat = {k: v for k, v in rec.options.items() if k in OPTIONS and OPTIONS[k].public}
+    flat = {
+        k: v
+        for k, v in rec.options.items()
+        if k in OPTIONS and (OPTIONS[k].public or k in SERVICE_SET)
+    }
     flat.setdefault("mode", settings.default_mode)
     flat.setdefault("resolution", settings.default_resolution)
     return ReconstructConfig.from_flat(

@@ -175,6 +175,11 @@ def job_options(settings: Settings, options: BaseModel) -> dict[str, Any]:
         flat["resolution"] = check_resolution(
             flat["resolution"], maximum=settings.max_resolution, allow_auto=True
         )
+        if (
+            flat["resolution"] == AUTO
+            and settings.max_resolution < OPTIONS["max_resolution"].default
+        ):
+            flat["max_resolution"] = settings.max_resolution  # the grid "auto" picks obeys the cap
         ReconstructConfig.from_flat(flat)
     except ConfigError as exc:
         raise HTTPException(422, str(exc)) from None

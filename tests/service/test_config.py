@@ -43,3 +43,24 @@ def test_every_setting_is_documented():
         f"GEOLA_{n.upper()}" for n in Settings.model_fields if f"GEOLA_{n.upper()}" not in doc
     ]
     assert not missing, f"document in docs/service.md: {missing}"
+
+
+def test_default_resolution_is_the_pipelines_auto_and_obeys_the_cap(monkeypatch):
+    """A job without a resolution gets the library's default (the grid from the data),
+    and the grid "auto" may pick never exceeds GEOLA_MAX_RESOLUTION."""
+    from pipeline.config import ReconstructConfig
+    from service.api.options import job_options
+    from service.api.options import JobOptions
+
+    monkeypatch.delenv("GEOLA_DEFAULT_RESOLUTION", raising=False)
+    assert Settings().default_resolution == "auto"
+    monkeypatch.setenv("GEOLA_DEFAULT_RESOLUTION", "64")
+    assert Settings().default_resolution == 64
+    with pytest.raises(ValidationError, match="DEFAULT_RESOLUTION"):
+        Settings(default_resolution=17)
+    flat = job_options(Settings(default_resolution="auto", max_resolution=128), JobOptions())
+    assert flat["resolution"] == "auto" and flat["max_resolution"] == 128
+    run = {k: flat[k] for k in ("mode", "resolution", "max_resolution")}
+    assert ReconstructConfig.from_flat(run).sampling.max_resolution == 128
+    flat = job_options(Settings(default_resolution="auto", max_resolution=512), JobOptions())
+    assert "max_resolution" not in flat  # the pipeline's own cap (256) is the smaller

@@ -59,8 +59,11 @@ function buildOptions() {
   const parts = [];
   if (o.mode) parts.push(`<label>Mode <select name="mode">${o.mode.enum.map((m) =>
     `<option${m === c.defaults.mode ? ' selected' : ''}>${esc(m)}</option>`).join('')}</select></label>`);
-  if (o.resolution) parts.push(`<label title="${esc(o.resolution.description)}">Resolution <input name="resolution" type="number"
-    min="${o.resolution.minimum}" max="${o.resolution.maximum}" step="${o.resolution.multipleOf}" value="${c.defaults.resolution}"></label>`);
+  // "auto" (the grid from the data) or an even number in the API's bounds: a text input
+  // with suggestions, checked by the API's own rule as you type
+  if (o.resolution) parts.push(`<label title="${esc(o.resolution.description)}">Resolution <input name="resolution"
+    list="resolution-choices" size="6" value="${esc(String(c.defaults.resolution))}"><datalist id="resolution-choices">
+    ${['auto', 128, 256, o.resolution.maximum].map((v) => `<option value="${esc(String(v))}">`).join('')}</datalist></label>`);
   parts.push(`<span>Formats ${o.formats.enum.map((f) => `<label><input type="checkbox" name="formats" value="${esc(f)}"
     ${c.defaults.formats.includes(f) ? 'checked' : ''}>${esc(f)}</label>`).join(' ')}</span>`);
   parts.push('<label>Name <input name="name" maxlength="200" placeholder="(file name)"></label>');
