@@ -149,8 +149,10 @@ def _run_peer(name: str, pts: np.ndarray, gt, timeout_s: float) -> dict:
     return row
 
 
-def _median(xs) -> float:
-    xs = [x for x in xs if x is not None and np.isfinite(x)]
+def _median(xs, *, failures_count: bool = False) -> float:
+    """Median of the finite values; with ``failures_count`` an inf (a failed
+    run's CD) stays in, as EVAL.md counts failures."""
+    xs = [x for x in xs if x is not None and (np.isfinite(x) or (failures_count and x == math.inf))]
     return float(np.median(xs)) if xs else math.nan
 
 
@@ -212,12 +214,13 @@ def _summary(runs: list[dict], *, peers: bool) -> dict:
     for k in ("patch", "udf", "extract"):
         s[f"median_ours_{k}_s"] = _median([r["ours"].get(k) for r in runs])
     s["median_udf_qps"] = _median([r["ours"].get("udf_qps") for r in runs])
-    s["median_ours_cd"] = _median([r["ours"].get("cd") for r in runs])
+    s["median_ours_cd"] = _median([r["ours"].get("cd") for r in runs], failures_count=True)
     s["median_ours_f1"] = _median([r["ours"].get("f1_0.005") for r in runs])
     if peers:
         for p in PEERS:
-            s[f"median_{p}_s"] = _median([r[p].get("total") for r in runs])
-            s[f"median_{p}_cd"] = _median([r[p].get("cd") for r in runs])
+            # times of the runs that gave a mesh; CD with the failures as inf
+            s[f"median_{p}_s"] = _median([r[p]["total"] for r in runs if "error" not in r[p]])
+            s[f"median_{p}_cd"] = _median([r[p].get("cd") for r in runs], failures_count=True)
             s[f"median_{p}_f1"] = _median([r[p].get("f1_0.005") for r in runs])
             s[f"{p}_failures"] = sum("error" in r[p] for r in runs)
             s[f"ours_over_{p}_of_medians"] = s["median_ours_s"] / s[f"median_{p}_s"]
@@ -386,7 +389,8 @@ def main(argv: list[str] | None = None) -> int:
                     if peers:
                         for p in PEERS:
                             pt = peer_rows[p]["total"]
-                            run[f"ours_vs_{p}"] = o["total"] / pt if pt > 0 else math.nan
+                            ok = pt > 0 and "error" not in peer_rows[p] and "error" not in o
+                            run[f"ours_vs_{p}"] = o["total"] / pt if ok else math.nan
                     runs[m].append(run)
                     line = (
                         f"{name} {variant} [{m}]: n {o.get('resolution', '-')}, patch "

@@ -9,6 +9,7 @@ References
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -157,13 +158,16 @@ def extract_mesh(
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
             continue
+        # a level tried after a failed cut (a noisy field) runs the whole
+        # schedule: the early stop moved CD by up to +1.5 % there (abc noisy, 1.6 h)
+        retry = best is not None
         x, faces, dropped, step_s, step_cpu, info = _cover_shrink_cut(
             vol,
             level,
             h,
             lo,
             dev,
-            schedule,
+            dataclasses.replace(schedule, converged_fraction=0.0) if retry else schedule,
             field,
             cut,
             cut_settings,
