@@ -218,6 +218,11 @@ class RadiusConfig:
     sigma_percentiles: tuple[float, float, float, float] | None = _opt(
         None, "fixed (p10, p40, p60, p90) of sigma instead of the cloud's own (tiles share them)"
     )
+    noise_ratio: float = _opt(
+        0.1,
+        "the radius never falls below the data's noise / this (the largest noise-to-radius "
+        "ratio the shipped weights were trained on); 0: no noise floor (the paper)",
+    )
     robust_sigma: bool = _opt(
         True,
         "sigma refit without points beyond 2.5 sqrt(l0) of the first plane (stray points "
@@ -225,10 +230,12 @@ class RadiusConfig:
     )
 
     def __post_init__(self) -> None:
-        for name in ("r0", "s_max", "s_min", "alpha", "beta"):
+        for name in ("r0", "s_max", "s_min", "alpha", "beta", "noise_ratio"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 _fail(name, v, "a finite number")
+        if not 0 <= self.noise_ratio <= 1:
+            _fail("noise_ratio", self.noise_ratio, "in [0, 1]")
         if not self.r0 > 0:
             _fail("r0", self.r0, "> 0")
         if not 0 < self.s_min <= 1 <= self.s_max:
@@ -241,6 +248,12 @@ class RadiusConfig:
             if len(p) != 4 or not 0 <= p[0] <= p[1] <= p[2] <= p[3] <= 1 / 3:
                 _fail("sigma_percentiles", self.sigma_percentiles, "4 ascending values in [0, 1/3]")
             object.__setattr__(self, "sigma_percentiles", p)
+
+    def noise_floor(self, noise: float) -> float:
+        """The smallest patch radius for data of this noise (unit-cube units): the
+        network has never seen noise above ``noise_ratio`` of its radius, and a patch
+        that small no longer averages the noise it holds."""
+        return noise / self.noise_ratio if self.noise_ratio > 0 else 0.0
 
     def r0_at(self, resolution: int) -> float:
         """r0 at ``resolution`` (the same number of voxels at every resolution)."""

@@ -159,13 +159,17 @@ def _schedule(sigma: np.ndarray, cfg: ReconstructConfig) -> RadiusSchedule:
     return RadiusSchedule(*r.sigma_percentiles, **knobs)
 
 
-def _adaptive(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig) -> QueryPlan:
+def _adaptive(
+    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
+) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
     coarse, nb, scale, sigma, seconds = _coarse_sigma(pts, tree, grid, cfg)
     t = time.perf_counter()
     sched = _schedule(sigma, cfg)
-    # the paper's r0 s(sigma), never below what the local data needs (issue 13)
-    radius = np.maximum(r0 * sched.scale(sigma), scale)
+    # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
+    # below the radius that still averages the data's noise (issue 14)
+    floor = min(cfg.radius.noise_floor(noise), cfg.r0 * cfg.radius.max_factor)
+    radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
     duplicate = sigma > sched.p60
     thr = cfg.sampling.refine_threshold
     parents = np.flatnonzero(sigma > (np.inf if thr is None else thr))
@@ -195,13 +199,18 @@ def _adaptive(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
         "sigma_percentiles": sched.as_dict(),
         "neighbour_lists_truncated": int(nb.truncated.sum()),
         "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
+        "noise_floor": floor,
+        "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),
     }
     return QueryPlan(chunks, stages, seconds, total=n_coarse + len(children))
 
 
-def _baseline(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig) -> QueryPlan:
+def _baseline(
+    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
+) -> QueryPlan:
     r0, s = cfg.r0, cfg.sampling
-    stages: dict[str, Any] = {"r0": r0}
+    floor = min(cfg.radius.noise_floor(noise), cfg.r0 * cfg.radius.max_factor)
+    stages: dict[str, Any] = {"r0": r0, "noise_floor": floor}
     point_scale = _point_scale(pts, tree, cfg)
 
     def chunks() -> Iterator[QueryChunk]:
@@ -213,21 +222,23 @@ def _baseline(pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
             grid,
             step=1,
             radius=r0,
+            gather_radius=max(r0, floor),
             k=s.gather_k,
             min_neighbours=s.min_neighbours,
             point_scale=point_scale,
         ):
             n += len(sites)
-            yield sites, nb, np.maximum(scale, r0), np.zeros(len(sites), dtype=bool)
+            yield sites, nb, np.maximum(scale, max(r0, floor)), np.zeros(len(sites), dtype=bool)
         stages["fine_queries"] = n
 
     return QueryPlan(chunks, stages, {})
 
 
 def plan_queries(
-    pts: np.ndarray, tree: cKDTree, grid: Grid, config: ReconstructConfig
+    pts: np.ndarray, tree: cKDTree, grid: Grid, config: ReconstructConfig, *, noise: float = 0.0
 ) -> QueryPlan:
-    """The query plan of ``config.mode`` for unit-cube points ``pts``.
+    """The query plan of ``config.mode`` for unit-cube points ``pts`` whose noise
+    (:class:`pipeline.scale.DataScale`, unit-cube units) is ``noise``.
 
     Raises
     ------
@@ -236,4 +247,4 @@ def plan_queries(
         while streaming and ends with no evaluated query instead).
     """
     build = _adaptive if config.mode is Mode.ADAPTIVE else _baseline
-    return build(pts, tree, grid, config)
+    return build(pts, tree, grid, config, noise)

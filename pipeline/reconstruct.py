@@ -260,12 +260,12 @@ def _mesh_on_grid(
     pc: PointCloud,
     predictor: Any,
     prog: _Progress,
-    spacing: float,
+    data: DataScale,
 ) -> _GridRun:
     """Plan, evaluate, fill and extract on ``cfg``'s grid; self-check the mesh."""
     t = time.perf_counter()
     grid = Grid.for_resolution(cfg.resolution)
-    plan = plan_queries(norm.points, norm.tree, grid, cfg)
+    plan = plan_queries(norm.points, norm.tree, grid, cfg, noise=data.noise)
     plan_time = time.perf_counter() - t
     prog("patch", 1.0)
     ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)
@@ -288,7 +288,7 @@ def _mesh_on_grid(
             device=cfg.runtime.device,
             progress=prog.stage("extract"),
             support=norm.points,  # parts the data holds are kept (thin poles, wires)
-            support_tolerance=check_tolerance(spacing, grid.h),
+            support_tolerance=check_tolerance(data.spacing, grid.h),
         )
     except RuntimeError as exc:  # the extractor's "no surface below the iso-value"
         raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
@@ -303,13 +303,13 @@ def _mesh_on_grid(
             ext.vertices,
             ext.faces,
             norm.points,
-            distance=cfg.extract.trim * max(spacing, grid.h),
+            distance=cfg.extract.trim * max(data.spacing, grid.h),
             tree=norm.tree,
         )
         if len(ext.faces) == 0:
             raise ReconstructionError(f"{pc.source}: no surface lies near the points")
     check = self_check(
-        norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=spacing, tree=norm.tree
+        norm.points, ext.vertices, ext.faces, voxel=grid.h, spacing=data.spacing, tree=norm.tree
     )
     if not ext.info.get("cut_ok", True):
         kept = ", ".join(f"{a['kept_fraction']:.1%} at {a['iso']} h" for a in ext.info["iso_tried"])
@@ -577,14 +577,13 @@ def reconstruct(
     predictor = _load_predictor(cfg.runtime.weights, cfg.runtime.device)
     load_seconds = time.perf_counter() - t  # cached after the first call
     prog("patch", 0.4)
-    spacing = data.spacing
-    run = _mesh_on_grid(run_cfg, norm, pc, predictor, prog, spacing)
+    run = _mesh_on_grid(run_cfg, norm, pc, predictor, prog, data)
     run.plan.seconds["load_model"] = load_seconds
     attempts = [run]
     retry = _coarser(run_cfg) if not run.check.ok and cfg.extract.retry_coarser else None
     if retry is not None:  # a failed check: the same points on a grid half as fine
         try:
-            again = _mesh_on_grid(retry, norm, pc, predictor, prog, spacing)
+            again = _mesh_on_grid(retry, norm, pc, predictor, prog, data)
         except ReconstructionError:
             again = None
         if again is not None:

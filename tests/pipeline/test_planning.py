@@ -1,0 +1,38 @@
+"""The query plan's radius: never below the radius that averages the data's noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline.config import ReconstructConfig
+from pipeline.planning import plan_queries
+from pipeline.queries import Grid
+
+
+def _noisy_sheet(n: int = 6000, noise: float = 0.004) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.4, 0.4, (n, 2))
+    z = 0.15 * np.sin(6 * xy[:, 0]) + rng.normal(0, noise, n)  # curved: sigma varies
+    return np.c_[xy, z]
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "baseline"])
+def test_radius_never_below_the_noise_floor(mode):
+    pts = _noisy_sheet()
+    cfg = ReconstructConfig.from_flat(mode=mode, resolution=96, outliers="off")
+    grid, tree = Grid.for_resolution(cfg.resolution), cKDTree(pts)
+    noise = 1.2 * cfg.r0 * cfg.radius.noise_ratio  # a floor of 1.2 r0: inside s(sigma)'s range
+    off = plan_queries(pts, tree, grid, cfg.replace(noise_ratio=0.0), noise=noise)
+    on = plan_queries(pts, tree, grid, cfg, noise=noise)
+    floor = on.stages["noise_floor"]
+    assert floor == pytest.approx(
+        min(noise / cfg.radius.noise_ratio, cfg.r0 * cfg.radius.max_factor)
+    )
+    r_off = np.concatenate([c[2] for c in off.chunks()])
+    r_on = np.concatenate([c[2] for c in on.chunks()])
+    assert off.stages["noise_floor"] == 0.0
+    assert r_on.min() >= floor - 1e-12
+    assert (r_off < floor).any()  # the floor changed something
+    np.testing.assert_array_equal(r_on, np.maximum(r_off, floor))
