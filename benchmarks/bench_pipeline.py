@@ -110,7 +110,9 @@ def _run_ours(path: Path, gt, cfg, *, patch_only: bool) -> dict:
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     rep = res.report
     tm = rep["timings"]
-    ext = rep["stages"].get("extract", {})
+    stages = rep.get("stages") or {}  # a tiled run (large auto grid) reports per tile
+    ext = stages.get("extract") or {}
+    n = (stages.get("grid") or {}).get("n") or (rep.get("grid") or {}).get("resolution")
     row = {
         "patch": tm["read"] + tm["patch"],
         "udf": tm["udf"],
@@ -119,7 +121,8 @@ def _run_ours(path: Path, gt, cfg, *, patch_only: bool) -> dict:
         "cpu": cpu,
         "evaluated": int(rep["counts"]["queries_evaluated"]),
         "filled": int(rep["counts"]["queries_filled"]),
-        "resolution": int(rep["stages"]["grid"]["n"]),
+        "resolution": n,
+        "tiled": "grid" not in stages,
         "grid_reason": (rep.get("grid") or {}).get("reason"),
         "attempts": len(rep.get("attempts") or []) or 1,
         "self_check": (rep.get("self_check") or {}).get("status"),
