@@ -16,21 +16,11 @@ from pipeline.config import ConfigError, ReconstructConfig
 from pipeline.io import PointCloud
 from pipeline.queries import Grid
 from pipeline.tiling.auto import TILE_GAIN, choose_tiling
-from tests.pipeline.test_reconstruct import NearestPoint, marching_cubes
 
 #: One tile's grid here: small (quick), with a core (76 voxels) past twice the
 #: 28-voxel overlap of the automatic tiles (the data-scaled radius up to 3 r0).
 MAX_RES = 144
 OFFSET = np.array([500_000.0, 4_000_000.0, 100.0])
-
-
-@pytest.fixture
-def standins(monkeypatch):
-    """The exact UDF of the patch points and marching cubes (test_reconstruct)."""
-    net = NearestPoint()
-    monkeypatch.setattr(R, "_load_predictor", lambda weights, device: net)
-    monkeypatch.setattr(R, "_extract", marching_cubes)
-    return net
 
 
 def _sheet(n: int = 12_000, seed: int = 0) -> np.ndarray:

@@ -51,14 +51,6 @@ def marching_cubes(udf, bounds, *, iso=None, cut=True, device="auto", progress=N
     return SimpleNamespace(vertices=v + bounds[0], faces=f.astype(np.int64), timings={}, info={})
 
 
-@pytest.fixture
-def standins(monkeypatch):
-    net = NearestPoint()
-    monkeypatch.setattr(R, "_load_predictor", lambda weights, device: net)
-    monkeypatch.setattr(R, "_extract", marching_cubes)
-    return net
-
-
 def sphere(n: int, *, seed: int = 0, centre=(0.0, 0.0, 0.0), radius=0.5):
     gt = trimesh.creation.icosphere(4, radius=radius)
     gt.apply_translation(centre)

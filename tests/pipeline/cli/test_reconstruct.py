@@ -10,16 +10,9 @@ import numpy as np
 import pytest
 import trimesh
 
-import pipeline.reconstruct as R
 from pipeline.cli import main
 from tests.paths import EXAMPLE, REPO, SCANS
-from tests.pipeline.test_reconstruct import NearestPoint, marching_cubes, sphere
-
-
-@pytest.fixture
-def standins(monkeypatch):
-    monkeypatch.setattr(R, "_load_predictor", lambda weights, device: NearestPoint())
-    monkeypatch.setattr(R, "_extract", marching_cubes)
+from tests.pipeline.test_reconstruct import sphere
 
 
 def test_writes_mesh_and_report(standins, tmp_path, capsys):
