@@ -49,8 +49,7 @@ def test_default_resolution_is_the_pipelines_auto_and_obeys_the_cap(monkeypatch)
     """A job without a resolution gets the library's default (the grid from the data),
     and the grid "auto" may pick never exceeds GEOLA_MAX_RESOLUTION."""
     from pipeline.config import ReconstructConfig
-    from service.api.options import job_options
-    from service.api.options import JobOptions
+    from service.api.options import JobOptions, job_options
 
     monkeypatch.delenv("GEOLA_DEFAULT_RESOLUTION", raising=False)
     assert Settings().default_resolution == "auto"
