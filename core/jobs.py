@@ -193,14 +193,22 @@ class JobStore:
     REDIS_BACKOFF_S = 5.0
     _redis_down_until = 0.0
 
+    def redis_usable(self) -> bool:
+        """Is there a Redis, and has it not just failed (see :data:`REDIS_BACKOFF_S`)?"""
+        return self.live is not None and time.monotonic() >= self._redis_down_until
+
+    def redis_failed(self) -> None:
+        """Leave Redis alone for :data:`REDIS_BACKOFF_S` (also the API's async polls)."""
+        self._redis_down_until = time.monotonic() + self.REDIS_BACKOFF_S
+
     def _redis(self, call, *args, **kw):
         """``call(*args)`` on Redis, or None while Redis has just failed."""
-        if self.live is None or time.monotonic() < self._redis_down_until:
+        if not self.redis_usable():
             return None
         try:
             return call(*args, **kw)
         except Exception:  # Redis down: storage stays the truth
-            self._redis_down_until = time.monotonic() + self.REDIS_BACKOFF_S
+            self.redis_failed()
             return None
 
     def _mirror(self, tenant: str, job_id: str, raw: str | None) -> None:

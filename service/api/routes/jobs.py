@@ -194,12 +194,14 @@ async def get_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobP
     """The hot path of every client: an unfinished job is answered on the event loop
     from its copy in Redis and its progress, read in one round trip; anything else
     (a finished job, no copy, Redis down) goes to a thread and reads storage."""
-    if services.aio_redis is not None and valid_job_id(job_id):
+    store = services.store
+    if services.aio_redis is not None and valid_job_id(job_id) and store.redis_usable():
         try:
             raw, progress = await services.live.poll_view(services.aio_redis, tenant, job_id)
         except redis.RedisError:
-            raw = progress = None  # storage stays the truth
-        rec = services.store.servable_copy(raw, tenant)
+            raw = progress = None  # storage stays the truth; Redis skipped for a while
+            store.redis_failed()
+        rec = store.servable_copy(raw, tenant)
         if rec is not None:
             return JobPublic.of(rec, live=progress)
     return await run_in_threadpool(_poll_from_storage, services, tenant, job_id)
