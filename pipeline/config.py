@@ -219,14 +219,17 @@ class RadiusConfig:
         None, "fixed (p10, p40, p60, p90) of sigma instead of the cloud's own (tiles share them)"
     )
     noise_ratio: float = _opt(
-        0.1,
-        "the radius never falls below the data's noise / this (the largest noise-to-radius "
-        "ratio the shipped weights were trained on); 0: no noise floor (the paper)",
+        0.0,
+        "the radius never falls below the data's noise / this (0.1: the largest noise-to-"
+        "radius ratio the shipped weights were trained on); 0 (default): no floor, the "
+        "paper's rule (on a cloud that is no surface, e.g. uniform noise, the floor's wide "
+        "patches mesh a foam that passes the self-check)",
     )
     robust_sigma: bool = _opt(
-        True,
+        False,
         "sigma refit without points beyond 2.5 sqrt(l0) of the first plane (stray points "
-        "do not read as curvature); false: the paper's plain PCA",
+        "do not read as curvature; off by default: it also drops the far side of a pole "
+        "thinner than the radius, whose cut then fails); false: the paper's plain PCA",
     )
 
     def __post_init__(self) -> None:

@@ -55,14 +55,15 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
         help_ = f"{opt.help} (default: {shown})".replace("%", "%%")
         kinds = [t for t in get_args(opt.type) if t is not type(None)] or [opt.type]
         kind = int_or_word if set(kinds) == {int, str} else kinds[0]
-        if kind is bool:  # cut: on by default, --no-cut turns it off
+        if kind is bool:  # on by default: --no-cut turns it off; off: --robust-sigma on
+            on = bool(opt.default)
             g.add_argument(
-                "--no-" + opt.name.replace("_", "-"),
+                ("--no-" if on else "--") + opt.name.replace("_", "-"),
                 dest=opt.name,
                 action="store_const",
-                const=False,
+                const=not on,
                 default=_UNSET,
-                help=f"turn off: {opt.help}".replace("%", "%%"),
+                help=f"turn {'off' if on else 'on'}: {opt.help}".replace("%", "%%"),
             )
         elif isinstance(kind, type) and issubclass(kind, Enum):
             g.add_argument(

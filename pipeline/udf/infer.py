@@ -51,6 +51,13 @@ class UDFPredictor:
         self.model = model.to(self.device).eval()
         if precision == "auto":
             precision = "bf16" if bf16_is_fast(self.device) else "fp32"
+        elif precision == "bf16" and fused and not bf16_is_fast(self.device):
+            # oneDNN has no bf16 inner product without AVX512-BF16/AMX (it raises
+            # "could not create a primitive descriptor" at the first call)
+            raise ValueError(
+                f"precision 'bf16' needs bf16 units on {self.device} (CPU: AVX512-BF16 or "
+                "AMX); this machine has none: use 'auto' or 'fp32'"
+            )
         self.precision = precision
         # None: per call, 16384 on CUDA, 2048 on CPU. With ``fused`` (the default) the
         # chunk only bounds the (chunk, K, 7) inputs and the per-patch fits; the

@@ -105,6 +105,8 @@ def test_cli_flags_come_from_the_config():
     assert cfg.sampling.refine_threshold is None
     assert cfg.radius.sigma_percentiles == (0.0, 0.01, 0.02, 0.03)
     for name in OPTIONS:  # every option has a flag
-        dashed = name.replace("_", "-")  # booleans are on by default: a --no- flag
-        flag = f"--no-{dashed}" if isinstance(OPTIONS[name].default, bool) else f"--{dashed}"
+        dashed = name.replace("_", "-")  # a boolean on by default: --no-X; off: --X
+        flag = f"--no-{dashed}" if OPTIONS[name].default is True else f"--{dashed}"
         assert flag in p.format_help(), flag
+    on = cli.config_from_args(p.parse_args(["in.ply", "-o", "o.ply", "--robust-sigma"]))
+    assert on.radius.robust_sigma is True and base.radius.robust_sigma is False

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from pipeline.udf import K, LocalUDFNet, ModelConfig, load_predictor, normalise_patches
+from pipeline.udf.infer import bf16_is_fast
 from pipeline.udf.model import FusedUDF, geometric_features
 from pipeline.udf.synthetic import generate
 
@@ -67,6 +68,13 @@ def test_fused_fp32_matches_reference(shipped, patches, random_weights):
     torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-5 * scale)
 
 
+#: oneDNN runs bf16 only on CPUs with AVX512-BF16/AMX (an AVX2-only CPU refuses it)
+needs_bf16 = pytest.mark.skipif(
+    not bf16_is_fast(torch.device("cpu")), reason="this CPU has no bf16 units (oneDNN)"
+)
+
+
+@needs_bf16
 def test_fused_bf16_close_to_reference(shipped, patches):
     q, p = patches
     with torch.inference_mode():
@@ -76,7 +84,7 @@ def test_fused_bf16_close_to_reference(shipped, patches):
     assert rel.mean() < 0.01 and rel.max() < 0.1
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("dtype", [torch.float32, pytest.param(torch.bfloat16, marks=needs_bf16)])
 def test_fused_batch_independent(shipped, patches, dtype):
     """A patch's value does not depend on its block, chunk or neighbours."""
     q, p = patches

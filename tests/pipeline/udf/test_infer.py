@@ -33,6 +33,19 @@ def test_predict_world_units(predictor, data):
     assert u.shape == (300,) and u.dtype == np.float32
     u2 = predictor.predict(data.queries * 10 + 3, data.patches * 10 + 3)
     np.testing.assert_allclose(u2, 10 * u, rtol=1e-3, atol=1e-5)
+
+
+def test_predict_world_units_bf16(predictor, data):
+    """The same in bf16 where the CPU runs it; a clear refusal where it cannot."""
+    import torch
+
+    from pipeline.udf.infer import bf16_is_fast
+
+    if not bf16_is_fast(torch.device("cpu")):
+        with pytest.raises(ValueError, match="bf16 units"):
+            load_predictor(device="cpu", precision="bf16")
+        return
+    u = predictor.predict(data.queries, data.patches)
     # bf16 per-point MLP: the fp32 rounding of the normalised coordinates moves a few
     # values across a bf16 rounding step (<1 % here, 0.2 % on average)
     bf = load_predictor(device="cpu", precision="bf16")
