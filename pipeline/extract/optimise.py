@@ -65,7 +65,11 @@ class ShrinkSchedule:
     projections: int = 2
     unfold_passes: int = 3
     tolerance: float = 0.01
-    converged_fraction: float = 0.01
+    #: 0 by default (the whole schedule): with 0.01 the shrink stopped at 45-50 of 60
+    #: iterations and a pole two spacings across came out in two pieces
+    #: (tests/pipeline/test_scans_synthetic.py); over 8 clouds it saved no time in all
+    #: (docs/extract.md). ``converged_fraction=0.01`` is the setting that was measured.
+    converged_fraction: float = 0.0
     check_every: int = 5
 
     def __post_init__(self) -> None:

@@ -236,10 +236,10 @@ def test_shrinking_stops_on_convergence() -> None:
 
     n = 64
     shape = S.sphere()
-    early = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu")
-    full = extract_mesh(
-        S.grid(shape, n), S.BOUNDS, device="cpu", schedule=ShrinkSchedule(converged_fraction=0)
+    early = extract_mesh(
+        S.grid(shape, n), S.BOUNDS, device="cpu", schedule=ShrinkSchedule(converged_fraction=0.01)
     )
+    full = extract_mesh(S.grid(shape, n), S.BOUNDS, device="cpu")  # the default: all of it
     assert early.info["shrink_iterations"] < ShrinkSchedule().iterations
     assert full.info["shrink_iterations"] == ShrinkSchedule().iterations
     _check(shape, early, n)
@@ -301,9 +301,12 @@ def test_resumed_shrinking_ends_where_a_whole_run_ends() -> None:
     field = GridField(v, np.zeros(3, int), device=dev)
     state: dict = {}
     stats: dict = {}
-    shrink_cover(verts, faces, field, device=dev, state=state, stats=stats)
+    early = ShrinkSchedule(converged_fraction=0.01)
+    shrink_cover(verts, faces, field, device=dev, schedule=early, state=state, stats=stats)
     assert stats["iterations"] < ShrinkSchedule().iterations
-    resumed = shrink_cover(verts, faces, field, device=dev, state=state, stats=stats)
+    resumed = shrink_cover(
+        verts, faces, field, device=dev, schedule=early, state=state, stats=stats
+    )
     assert stats["iterations"] == ShrinkSchedule().iterations
     field = GridField(v, np.zeros(3, int), device=dev)
     whole = shrink_cover(
