@@ -159,6 +159,11 @@ def _schedule(sigma: np.ndarray, cfg: ReconstructConfig) -> RadiusSchedule:
     return RadiusSchedule(*r.sigma_percentiles, **knobs)
 
 
+def _noise_floor(cfg: ReconstructConfig, noise: float) -> float:
+    """The smallest patch radius for this noise, within the gathered lists' reach."""
+    return min(cfg.radius.noise_floor(noise), cfg.r0 * cfg.radius.max_factor)
+
+
 def _adaptive(
     pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
 ) -> QueryPlan:
@@ -168,7 +173,7 @@ def _adaptive(
     sched = _schedule(sigma, cfg)
     # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
     # below the radius that still averages the data's noise (issue 14)
-    floor = min(cfg.radius.noise_floor(noise), cfg.r0 * cfg.radius.max_factor)
+    floor = _noise_floor(cfg, noise)
     radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
     duplicate = sigma > sched.p60
     thr = cfg.sampling.refine_threshold
@@ -209,7 +214,7 @@ def _baseline(
     pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
 ) -> QueryPlan:
     r0, s = cfg.r0, cfg.sampling
-    floor = min(cfg.radius.noise_floor(noise), cfg.r0 * cfg.radius.max_factor)
+    floor = _noise_floor(cfg, noise)
     stages: dict[str, Any] = {"r0": r0, "noise_floor": floor}
     point_scale = _point_scale(pts, tree, cfg)
 

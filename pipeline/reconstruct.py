@@ -43,6 +43,7 @@ from .patches import build_patches
 from .planning import QueryPlan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
+from .report import counts as report_counts
 from .scale import DataScale, estimate_scale
 from .selfcheck import SelfCheck, check_tolerance, self_check
 from .snap import snap_to_points
@@ -430,14 +431,14 @@ def _reconstruct_tiled(
         "format": pc.format,
         "timings": {k: round(float(v), 4) for k, v in out_timings.items()},
         "counts": {
-            "points_read": int(pc.n_read),
-            "points_dropped_nonfinite": int(pc.n_nonfinite),
-            "points_dropped_duplicate": int(pc.n_duplicates),
-            "points_dropped_outliers": int(norm.n_outliers),
-            "queries_evaluated": counted.get("queries_evaluated", 0),
-            "queries_filled": counted.get("queries_filled", 0),
-            "vertices": int(len(vertices)),
-            "faces": int(len(faces)),
+            **report_counts(
+                pc,
+                norm.n_outliers,
+                counted.get("queries_evaluated", 0),
+                counted.get("queries_filled", 0),
+                len(vertices),
+                len(faces),
+            ),
             "tiles": int(tiled["counts"]["tiles"]),
         },
         "options": cfg.to_flat(),

@@ -16,7 +16,23 @@ from .planning import QueryPlan
 from .queries import Grid
 from .selfcheck import SelfCheck
 
-__all__ = ["build_report"]
+__all__ = ["build_report", "counts"]
+
+
+def counts(
+    pc: PointCloud, n_outliers: int, n_evaluated: int, n_filled: int, n_vertices: int, n_faces: int
+) -> dict[str, int]:
+    """The report's ``counts``: the same keys for one grid and for automatic tiles."""
+    return {
+        "points_read": int(pc.n_read),
+        "points_dropped_nonfinite": int(pc.n_nonfinite),
+        "points_dropped_duplicate": int(pc.n_duplicates),
+        "points_dropped_outliers": int(n_outliers),
+        "queries_evaluated": int(n_evaluated),
+        "queries_filled": int(n_filled),
+        "vertices": int(n_vertices),
+        "faces": int(n_faces),
+    }
 
 
 def build_report(
@@ -50,16 +66,7 @@ def build_report(
         "source": pc.source,
         "format": pc.format,
         "timings": {k: round(float(v), 4) for k, v in timings.items()},
-        "counts": {
-            "points_read": int(pc.n_read),
-            "points_dropped_nonfinite": int(pc.n_nonfinite),
-            "points_dropped_duplicate": int(pc.n_duplicates),
-            "points_dropped_outliers": int(n_outliers),
-            "queries_evaluated": int(n_evaluated),
-            "queries_filled": int(n_filled),
-            "vertices": int(n_vertices),
-            "faces": int(n_faces),
-        },
+        "counts": counts(pc, n_outliers, n_evaluated, n_filled, n_vertices, n_faces),
         "options": config.to_flat(),
         "model": jsonable(model),
         "stages": jsonable(
