@@ -40,6 +40,7 @@ __all__ = [
     "ReconstructConfig",
     "RuntimeConfig",
     "SamplingConfig",
+    "SigmaRule",
     "AUTO",
     "check_resolution",
     "check_voxel",
@@ -63,6 +64,26 @@ class FillRule(StrEnum):
 
     KINK = "kink"
     PAPER = "paper"
+
+
+class SigmaRule(StrEnum):
+    """Which surface variation sigma (:mod:`pipeline.curvature`) drives the adaptive
+    radius and the refinement: the paper's plain PCA, or the one with the data's
+    noise variance taken off each eigenvalue ("denoised")."""
+
+    PAPER = "paper"
+    #: refinement on the denoised sigma, radius schedule on the paper's
+    DENOISED_REFINE = "denoised-refine"
+    #: both on the denoised sigma
+    DENOISED = "denoised"
+
+    @property
+    def refine_denoised(self) -> bool:
+        return self is not SigmaRule.PAPER
+
+    @property
+    def radius_denoised(self) -> bool:
+        return self is SigmaRule.DENOISED
 
 
 class OutlierMode(StrEnum):
@@ -161,6 +182,11 @@ class SamplingConfig:
     refine_threshold: float | None = _opt(
         0.05, "adaptive: coarse queries with sigma above this refine their 3x3x3 block (None: off)"
     )
+    refine_near: float = _opt(
+        0.0,
+        "adaptive: after the fill, evaluate the filled fine sites whose value is below this "
+        "many voxels (the field the extractor moves through; 0: off, the paper's fill only)",
+    )
     scale_k: int = _opt(
         16,
         "patch radius at least scale_c x the distance to the k-th nearest point, so thin parts "
@@ -193,6 +219,9 @@ class SamplingConfig:
         t = self.refine_threshold
         if t is not None and not (isinstance(t, int | float) and math.isfinite(t) and t >= 0):
             _fail("refine_threshold", t, "a finite number >= 0 or None")
+        rn = self.refine_near
+        if isinstance(rn, bool) or not isinstance(rn, int | float) or not 0 <= rn < math.inf:
+            _fail("refine_near", rn, "a finite number >= 0 (0: off)")
         object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
         if isinstance(self.scale_k, bool) or not isinstance(self.scale_k, int) or self.scale_k < 0:
             _fail("scale_k", self.scale_k, "an integer >= 0 (0: off)")
@@ -225,6 +254,13 @@ class RadiusConfig:
         "paper's rule (on a cloud that is no surface, e.g. uniform noise, the floor's wide "
         "patches mesh a foam that passes the self-check)",
     )
+    sigma_rule: SigmaRule = _opt(
+        SigmaRule.DENOISED_REFINE,
+        "surface variation sigma: 'denoised-refine' (default: the refinement test on sigma "
+        "with the data's noise variance taken off each covariance eigenvalue, so noise does "
+        "not trigger refinement; the radius schedule on the paper's), 'denoised' (both), "
+        "'paper' (plain PCA for both)",
+    )
     robust_sigma: bool = _opt(
         False,
         "sigma refit without points beyond 2.5 sqrt(l0) of the first plane (stray points "
@@ -237,6 +273,7 @@ class RadiusConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 _fail(name, v, "a finite number")
+        object.__setattr__(self, "sigma_rule", _enum(SigmaRule, "sigma_rule", self.sigma_rule))
         if not 0 <= self.noise_ratio <= 1:
             _fail("noise_ratio", self.noise_ratio, "in [0, 1]")
         if not self.r0 > 0:
@@ -299,8 +336,16 @@ class ExtractConfig:
     retry_coarser: bool = _opt(
         True, "when the self-check fails, retry once on a grid half as fine and keep the better"
     )
+    smooth: float = _opt(
+        1.6,
+        "blur the field before extraction by a Gaussian of this x noise / voxel voxels (at most "
+        "0.8; a clean cloud is not blurred; 0: off, DCUDF on the raw field)",
+    )
 
     def __post_init__(self) -> None:
+        sm = self.smooth
+        if isinstance(sm, bool) or not isinstance(sm, int | float) or not 0 <= sm < math.inf:
+            _fail("smooth", sm, "a finite number >= 0")
         if self.iso is not None and not (
             isinstance(self.iso, int | float) and math.isfinite(self.iso) and self.iso > 0
         ):

@@ -56,6 +56,7 @@ def neighbourhood_variation(
     *,
     radius: float | np.ndarray,
     robust: bool = False,
+    noise: float | tuple[float, ...] = 0.0,
 ) -> np.ndarray:
     """sigma of each query's points within ``radius`` (chunked to bound memory).
 
@@ -72,15 +73,24 @@ def neighbourhood_variation(
         and the adaptive radius shrinks exactly where strays need a wide patch to be
         outvoted; the refit measures the surface. Gaussian noise along the normal
         stays (2.5 standard deviations keep 98.8 % of it). False: the paper's plain PCA.
+    noise : float
+        Standard deviation of the points' noise (:class:`pipeline.scale.DataScale`).
+        Isotropic noise adds ``noise**2`` to every eigenvalue of a neighbourhood's
+        covariance, so it is subtracted before sigma is formed: sigma then measures
+        the surface's variation, not the noise's (on a noisy plane the paper's
+        sigma is noise^2 / (noise^2 + r^2 / 2), which at EVAL ``noisy`` ranks flat
+        queries as curved). 0: the paper's sigma. A tuple gives one sigma per
+        value from the same covariances.
 
     Returns
     -------
-    (m,) float64
+    (m,) float64, or (len(noise), m) for a tuple of noises
     """
     pts = np.asarray(points, dtype=np.float64)
     m = len(neighbours)
     r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
-    out = np.zeros(m)
+    noises = tuple(noise) if isinstance(noise, tuple) else (noise,)
+    out = np.zeros((len(noises), m))
     for s in range(0, m, _CHUNK):
         sl = slice(s, min(s + _CHUNK, m))
         within = neighbours.dist[sl] <= r[sl, None]
@@ -103,8 +113,9 @@ def neighbourhood_variation(
             keep &= resid <= REJECT * np.sqrt(np.clip(lam[:, 0], 0.0, None))[row] + 1e-12
             cnt = np.bincount(row, keep, minlength=n)
             mean, cov = _moments(p, row, n, keep.astype(np.float64))
-        out[sl] = _variation(cov, cnt)
-    return out
+        for j, eps in enumerate(noises):
+            out[j, sl] = _variation(cov, cnt, eps)
+    return out if isinstance(noise, tuple) else out[0]
 
 
 #: ``neighbourhood_variation(robust=True)`` drops points beyond this many sqrt(l0),
@@ -127,9 +138,10 @@ def _moments(
     return mean, s2 / cnt[:, :, None] - mean[:, :, None] * mean[:, None, :]
 
 
-def _variation(cov: np.ndarray, cnt: np.ndarray) -> np.ndarray:
-    """l0 / (l0 + l1 + l2) of (m, 3, 3) covariances; 0 under 3 points or no spread."""
-    lam = np.clip(np.linalg.eigvalsh(cov), 0.0, None)
+def _variation(cov: np.ndarray, cnt: np.ndarray, noise: float = 0.0) -> np.ndarray:
+    """l0 / (l0 + l1 + l2) of (m, 3, 3) covariances less ``noise**2`` on each
+    eigenvalue; 0 under 3 points or no spread."""
+    lam = np.clip(np.linalg.eigvalsh(cov) - float(noise) ** 2, 0.0, None)
     tot = lam.sum(axis=1)
     ok = (cnt >= 3) & (tot > 0)
     return np.where(ok, lam[:, 0] / np.where(ok, tot, 1.0), 0.0)

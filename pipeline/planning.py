@@ -44,7 +44,15 @@ from .queries import (
 )
 from .radius import RadiusSchedule, fit_schedule
 
-__all__ = ["CHUNK", "QueryChunk", "QueryPlan", "coarse_sigma", "plan_queries", "site_keys"]
+__all__ = [
+    "CHUNK",
+    "QueryChunk",
+    "QueryPlan",
+    "coarse_sigma",
+    "near_zero_plan",
+    "plan_queries",
+    "site_keys",
+]
 
 #: Queries per patch/inference chunk: bounds memory ((chunk, K, 3) float32 = 48 MB).
 CHUNK = 32768
@@ -74,6 +82,9 @@ class QueryPlan:
     stages: dict[str, Any]
     seconds: dict[str, float]
     total: int | None = None
+    #: Adaptive: the patch radius and padding rule a fine site inherits from its
+    #: coarse cell (the :func:`near_zero_plan` of the same run reads it).
+    site_radius: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
 
 
 def site_keys(
@@ -96,12 +107,21 @@ def _point_scale(pts: np.ndarray, tree: cKDTree, cfg: ReconstructConfig) -> np.n
     return point_scales(pts, tree, k=s.scale_k, factor=s.scale_c, cap=s.scale_cap * cfg.r0)
 
 
+def _sigma_noises(cfg: ReconstructConfig, noise: float) -> tuple[float, float]:
+    """The noise taken off sigma's eigenvalues for the radius schedule and for
+    the refinement test, by ``cfg``'s sigma rule."""
+    rule = cfg.radius.sigma_rule
+    return (noise if rule.radius_denoised else 0.0, noise if rule.refine_denoised else 0.0)
+
+
 def _coarse_sigma(
-    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig
-) -> tuple[np.ndarray, Neighbours, np.ndarray, np.ndarray, dict[str, float]]:
+    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float = 0.0
+) -> tuple[np.ndarray, Neighbours, np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
     """Near-surface coarse sites, their neighbour lists (gathered to the largest
-    radius), their data scale and their surface variation sigma (over the same
-    scale as the selection: max(r0, data scale))."""
+    radius), their data scale, and their surface variation sigma for the radius
+    schedule and for the refinement test (over the same scale as the selection:
+    max(r0, data scale); ``noise`` taken off by ``cfg``'s sigma rule, see
+    :func:`pipeline.curvature.neighbourhood_variation`)."""
     s = cfg.sampling
     t = time.perf_counter()
     found = list(
@@ -129,24 +149,29 @@ def _coarse_sigma(
     t_select = time.perf_counter() - t
     t = time.perf_counter()
     sigma = neighbourhood_variation(
-        pts, nb, radius=np.maximum(scale, cfg.r0), robust=cfg.radius.robust_sigma
+        pts,
+        nb,
+        radius=np.maximum(scale, cfg.r0),
+        robust=cfg.radius.robust_sigma,
+        noise=_sigma_noises(cfg, noise),
     )
     return (
         coarse,
         nb,
         scale,
-        sigma,
+        sigma[0],
+        sigma[1],
         {"select_gather": t_select, "curvature": time.perf_counter() - t},
     )
 
 
-def coarse_sigma(points: np.ndarray, config: ReconstructConfig) -> np.ndarray:
+def coarse_sigma(points: np.ndarray, config: ReconstructConfig, noise: float = 0.0) -> np.ndarray:
     """Sigma of the coarse queries of a cloud already in the unit cube (the
-    numbers whose percentiles set the radius schedule); empty when no query has
-    enough points."""
+    numbers whose percentiles set the radius schedule), ``noise`` its
+    :class:`pipeline.scale.DataScale` noise; empty when no query has enough points."""
     grid = Grid.for_resolution(config.resolution)
     try:
-        return _coarse_sigma(points, cKDTree(points), grid, config)[3]
+        return _coarse_sigma(points, cKDTree(points), grid, config, noise)[3]
     except ReconstructionError:
         return np.zeros(0)
 
@@ -168,7 +193,7 @@ def _adaptive(
     pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
 ) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
-    coarse, nb, scale, sigma, seconds = _coarse_sigma(pts, tree, grid, cfg)
+    coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
     t = time.perf_counter()
     sched = _schedule(sigma, cfg)
     # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
@@ -177,8 +202,8 @@ def _adaptive(
     radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
     duplicate = sigma > sched.p60
     thr = cfg.sampling.refine_threshold
-    parents = np.flatnonzero(sigma > (np.inf if thr is None else thr))
-    children, owner = refinement_sites(grid, coarse[parents], priority=sigma[parents])
+    parents = np.flatnonzero(sigma_refine > (np.inf if thr is None else thr))
+    children, owner = refinement_sites(grid, coarse[parents], priority=sigma_refine[parents])
     prow = parents[owner]  # coarse row of each child's parent
     seconds["radius_refine"] = time.perf_counter() - t
     n_coarse = len(coarse)
@@ -196,6 +221,17 @@ def _adaptive(
             cnb = gather_neighbours(tree, grid.xyz(children[sl]), radius=r_child, k=k)
             yield children[sl], cnb, child_radius[sl], child_dup[sl]
 
+    # each fine site's coarse cell corner (even indices): its radius and padding rule
+    m = grid.shape[0]
+    coarse_rows = np.full(((m + 1) // 2) ** 3, -1, dtype=np.int64)
+    coarse_rows[_coarse_cell(coarse, m)] = np.arange(n_coarse)
+
+    def site_radius(sites: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        row = coarse_rows[_coarse_cell(sites, m)]
+        fallback = max(r0, floor)  # a cell whose corner was not near the surface
+        r = np.where(row >= 0, radius[np.maximum(row, 0)], fallback)
+        return r, np.where(row >= 0, duplicate[np.maximum(row, 0)], False)
+
     stages = {
         "r0": r0,
         "coarse_queries": int(n_coarse),
@@ -204,10 +240,47 @@ def _adaptive(
         "sigma_percentiles": sched.as_dict(),
         "neighbour_lists_truncated": int(nb.truncated.sum()),
         "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
+        "sigma_rule": cfg.radius.sigma_rule.value,
+        "sigma_noise": noise,
         "noise_floor": floor,
         "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),
     }
-    return QueryPlan(chunks, stages, seconds, total=n_coarse + len(children))
+    return QueryPlan(
+        chunks, stages, seconds, total=n_coarse + len(children), site_radius=site_radius
+    )
+
+
+def _coarse_cell(sites: np.ndarray, m: int) -> np.ndarray:
+    """Flat id, on the coarse lattice, of the even-index corner of each fine site's cell."""
+    i, j, k = np.unravel_index(sites, (m, m, m))
+    c = (m + 1) // 2
+    return np.ravel_multi_index((i // 2, j // 2, k // 2), (c, c, c))
+
+
+def near_zero_plan(
+    tree: cKDTree, grid: Grid, cfg: ReconstructConfig, plan: QueryPlan, sites: np.ndarray
+) -> QueryPlan:
+    """A second adaptive pass: the filled fine ``sites`` nearest the zero set,
+    evaluated by the network with their coarse cell's radius.
+
+    Why: the fill is exact for a linear field but a learned UDF near its zero set
+    is not linear, and on noisy input the coarse values it interpolates carry the
+    noise of a coarse lattice; the extractor moves the cover exactly through
+    these sites. Evaluating them (``sampling.refine_near``) gives the extractor
+    the field the baseline has there at a fraction of its evaluations.
+    """
+    if plan.site_radius is None:
+        raise ValueError("near_zero_plan needs an adaptive plan")
+    k = cfg.sampling.gather_k
+    radius, duplicate = plan.site_radius(sites)
+
+    def chunks() -> Iterator[QueryChunk]:
+        for s in range(0, len(sites), CHUNK):
+            sl = slice(s, min(s + CHUNK, len(sites)))
+            nb = gather_neighbours(tree, grid.xyz(sites[sl]), radius=float(radius[sl].max()), k=k)
+            yield sites[sl], nb, radius[sl], duplicate[sl]
+
+    return QueryPlan(chunks, {"near_zero_sites": int(len(sites))}, {}, total=len(sites))
 
 
 def _baseline(

@@ -40,12 +40,13 @@ from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
 from .outliers import find_outliers
 from .patches import build_patches
-from .planning import QueryPlan, plan_queries, site_keys
+from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
 from .report import counts as report_counts
 from .scale import DataScale, estimate_scale
 from .selfcheck import SelfCheck, check_tolerance, self_check
+from .smooth import smooth_field, smoothing_sigma
 from .snap import snap_to_points
 from .trim import trim_unsupported
 
@@ -232,6 +233,39 @@ def _evaluate(
     return _Evaluated(sites, values, patch_time, udf_time)
 
 
+def _evaluate_near_zero(
+    udf: np.ndarray,
+    ev: _Evaluated,
+    plan: QueryPlan,
+    norm: _Normalised,
+    pc: PointCloud,
+    grid: Grid,
+    cfg: ReconstructConfig,
+    predictor: Any,
+    prog: _Progress,
+) -> tuple[_Evaluated, int]:
+    """Evaluate, in place in ``udf``, the filled sites below ``refine_near`` voxels
+    (:func:`pipeline.planning.near_zero_plan`); the evaluations of both passes and
+    how many filled values were replaced."""
+    flat = udf.reshape(-1)
+    evaluated = np.zeros(flat.size, dtype=bool)
+    evaluated[ev.sites] = True
+    near = np.flatnonzero((flat < cfg.sampling.refine_near * grid.h) & ~evaluated)
+    if len(near) == 0:
+        return ev, 0
+    second = _evaluate(
+        near_zero_plan(norm.tree, grid, cfg, plan, near), norm, pc, grid, cfg, predictor, prog
+    )
+    flat[second.sites] = second.values
+    both = _Evaluated(
+        np.concatenate([ev.sites, second.sites]),
+        np.concatenate([ev.values, second.values]),
+        ev.patch_seconds + second.patch_seconds,
+        ev.udf_seconds + second.udf_seconds,
+    )
+    return both, int(len(second.sites))
+
+
 @dataclass
 class _GridRun:
     """One attempt: plan, evaluate, fill and extract on one grid, and its check."""
@@ -272,11 +306,19 @@ def _mesh_on_grid(
     ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)
 
     t = time.perf_counter()
+    udf_time = 0.0
     udf, known = scatter_values(grid.shape, ev.sites, ev.values, far=FAR)
     n_filled = 0
     if cfg.mode is Mode.ADAPTIVE:
         n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
-    udf_time = ev.udf_seconds + time.perf_counter() - t
+        if cfg.sampling.refine_near > 0:
+            udf_time += time.perf_counter() - t
+            ev, n_near = _evaluate_near_zero(udf, ev, plan, norm, pc, grid, cfg, predictor, prog)
+            n_filled -= n_near
+            t = time.perf_counter()
+    blur = smoothing_sigma(cfg.extract.smooth, data.noise, grid.h)
+    udf = smooth_field(udf, blur, grid.h)
+    udf_time += ev.udf_seconds + time.perf_counter() - t
     prog("udf", 1.0)
 
     t = time.perf_counter()
@@ -295,6 +337,7 @@ def _mesh_on_grid(
         raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
     if len(ext.faces) == 0:
         raise ReconstructionError(f"{pc.source}: the extractor found no surface")
+    ext.info["smooth_sigma_voxels"] = round(blur, 4)
     if cfg.extract.snap:  # sub-voxel: onto the surface the points define
         ext.vertices, ext.info["snap"] = snap_to_points(
             ext.vertices, norm.points, max_shift=grid.h, tree=norm.tree

@@ -38,6 +38,7 @@ def scan_sigma_percentiles(
         both the dense middle of a scan and its sparse edges count.
     """
     from pipeline.planning import coarse_sigma
+    from pipeline.scale import estimate_scale
     from pipeline.tiling.run import tile_unit_cube
 
     opts = (config or ReconstructConfig()).replace(resolution=manifest.plan.resolution)
@@ -50,7 +51,9 @@ def scan_sigma_percentiles(
         entry = ranked[i]
         tile = manifest.plan.tile(entry.index)
         unit = tile_unit_cube(tile, manifest.plan)
-        sigmas.append(coarse_sigma(unit.forward(manifest.points(entry) - tile.grid[0]), opts))
+        local = unit.forward(manifest.points(entry) - tile.grid[0])
+        # the tile's own noise, as its reconstruction measures it (pipeline.scale)
+        sigmas.append(coarse_sigma(local, opts, estimate_scale(local).noise))
     sigma = np.concatenate(sigmas)
     if len(sigma) == 0:
         return None

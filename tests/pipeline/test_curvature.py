@@ -87,3 +87,32 @@ def test_robust_sigma_ignores_strays_and_keeps_curvature_and_noise():
     a = neighbourhood_variation(noisy, nb, radius=0.2)
     b = neighbourhood_variation(noisy, nb, radius=0.2, robust=True)
     assert 0.8 * a.mean() < b.mean() <= a.mean()
+
+
+def test_denoised_sigma_takes_the_noise_off_and_keeps_curvature():
+    """Isotropic noise adds its variance to every eigenvalue: on a noisy plane the
+    paper's sigma is about noise^2 / (noise^2 + r^2 / 2) and the denoised one about
+    0; on a curved cap with the same noise the denoised sigma is the clean cap's."""
+    rng = np.random.default_rng(4)
+    eps, r = 0.01, 0.1
+    sheet = np.c_[rng.uniform(-1, 1, (200_000, 2)), np.zeros(200_000)]
+    noisy = sheet + rng.normal(0, eps, sheet.shape)
+    q = np.c_[rng.uniform(-0.5, 0.5, (40, 2)), np.zeros(40)]
+    nb = gather_neighbours(cKDTree(noisy), q, radius=r, k=4000)
+    paper = neighbourhood_variation(noisy, nb, radius=r)
+    clean = neighbourhood_variation(noisy, nb, radius=r, noise=eps)
+    # the points within r of a site on the sheet form a disc of radius ~r: in-plane
+    # variance r^2 / 4 per axis
+    np.testing.assert_allclose(paper.mean(), eps**2 / (eps**2 + r**2 / 2), rtol=0.15)
+    assert clean.mean() < 0.1 * paper.mean()
+
+    R, rc = 0.4, 0.12  # a sphere cap, clean and noisy
+    v = rng.normal(size=(400_000, 3))
+    cap = R * v / np.linalg.norm(v, axis=1, keepdims=True)
+    cq = np.array([[0, 0, R], [R, 0, 0], [0, -R, 0]])
+    noisy_cap = cap + rng.normal(0, 0.005, cap.shape)
+    nb = gather_neighbours(cKDTree(noisy_cap), cq, radius=rc, k=20000)
+    den = neighbourhood_variation(noisy_cap, nb, radius=rc, noise=0.005)
+    raw = neighbourhood_variation(noisy_cap, nb, radius=rc)
+    np.testing.assert_allclose(den, _cap_sigma(R, rc), rtol=0.15)
+    assert np.all(raw > 1.2 * _cap_sigma(R, rc))  # the paper's sigma reads the noise

@@ -21,7 +21,10 @@ def _noisy_sheet(n: int = 6000, noise: float = 0.004) -> np.ndarray:
 @pytest.mark.parametrize("mode", ["adaptive", "baseline"])
 def test_radius_never_below_the_noise_floor(mode):
     pts = _noisy_sheet()
-    cfg = ReconstructConfig.from_flat(mode=mode, resolution=96, outliers="off", noise_ratio=0.1)
+    # the paper's sigma: the noise passed here is a made-up one, larger than the sheet's
+    cfg = ReconstructConfig.from_flat(
+        mode=mode, resolution=96, outliers="off", noise_ratio=0.1, sigma_rule="paper"
+    )
     grid, tree = Grid.for_resolution(cfg.resolution), cKDTree(pts)
     noise = 1.2 * cfg.r0 * cfg.radius.noise_ratio  # a floor of 1.2 r0: inside s(sigma)'s range
     off = plan_queries(pts, tree, grid, cfg.replace(noise_ratio=0.0), noise=noise)

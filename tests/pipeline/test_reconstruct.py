@@ -131,6 +131,39 @@ def test_refinement_adds_sites_where_sigma_is_high(standins):
     assert pcts["p10"] <= pcts["p40"] <= pcts["p60"] <= pcts["p90"]
 
 
+def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, monkeypatch):
+    """refine_near: the filled fine sites below the gate are evaluated (the stand-in
+    network is the exact UDF of the cloud, so those sites then hold it), and the
+    counts move from filled to evaluated."""
+    _, pts = sphere(8000)
+    pc = PointCloud.from_array(pts)
+    grids = {}
+
+    def keep(udf, bounds, **kw):
+        grids[len(grids)] = udf.copy()
+        return marching_cubes(udf, bounds, **kw)
+
+    monkeypatch.setattr(R, "_extract", keep)
+    base = dict(resolution=RES, refine_threshold=None, outliers="off")
+    off = R.reconstruct(pc, R.ReconstructConfig.from_flat(**base))
+    on = R.reconstruct(pc, R.ReconstructConfig.from_flat(**base, refine_near=1.5))
+    co, cn = off.report["counts"], on.report["counts"]
+    added = cn["queries_evaluated"] - co["queries_evaluated"]
+    assert added > 0.2 * co["queries_evaluated"]  # a band of ~3 fine sites across the surface
+    assert cn["queries_filled"] == co["queries_filled"] - added
+    assert (
+        cn["queries_evaluated"] + cn["queries_filled"]
+        == co["queries_evaluated"] + co["queries_filled"]
+    )
+    g_off, g_on = grids[0], grids[1]
+    from pipeline.queries import Grid
+
+    h = Grid.for_resolution(RES).h
+    changed = g_on != g_off
+    assert 0 < changed.sum() <= added  # only re-evaluated sites move (a few keep their value)
+    assert (g_off[changed] < 1.5 * h).all()  # and only sites the fill put below the gate
+
+
 def test_output_in_input_frame_with_offset(standins):
     _, pts = sphere(5000, centre=(3.0, -2.0, 1.0), radius=2.0)
     big = pts + np.array([512_000.0, 5_400_000.0, 300.0])

@@ -6,6 +6,7 @@ import numpy as np
 
 from pipeline.config import ReconstructConfig
 from pipeline.planning import coarse_sigma
+from pipeline.scale import estimate_scale
 from pipeline.tiling.run import tile_unit_cube
 from pipeline.tiling.schedule import scan_sigma_percentiles
 from pipeline.tiling.tiler import TileManifest, tile_scan
@@ -31,7 +32,8 @@ def test_scan_percentiles_pool_the_sample_tiles(tmp_path):
         tile = manifest.plan.tile(e.index)
         unit = tile_unit_cube(tile, manifest.plan)
         local = unit.forward(manifest.points(e) - tile.grid[0])
-        sig.append(coarse_sigma(local, ReconstructConfig.from_flat(resolution=96)))
+        noise = estimate_scale(local).noise  # each tile's own noise, as its run measures it
+        sig.append(coarse_sigma(local, ReconstructConfig.from_flat(resolution=96), noise))
     np.testing.assert_allclose(p, np.percentile(np.concatenate(sig), [10, 40, 60, 90]))
     manifest.sigma_percentiles = p
     manifest.save()
