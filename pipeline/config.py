@@ -183,9 +183,10 @@ class SamplingConfig:
         0.05, "adaptive: coarse queries with sigma above this refine their 3x3x3 block (None: off)"
     )
     refine_near: float = _opt(
-        0.0,
-        "adaptive: after the fill, evaluate the filled fine sites whose value is below this "
-        "many voxels (the field the extractor moves through; 0: off, the paper's fill only)",
+        1.5,
+        "adaptive, on noisy data (noise >= 0.2 voxel): after the fill, evaluate the filled "
+        "fine sites whose value is below this many voxels (the field the extractor moves "
+        "through; 0: off, the paper's fill only)",
     )
     scale_k: int = _opt(
         16,

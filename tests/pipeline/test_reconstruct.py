@@ -135,7 +135,9 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
     """refine_near: the filled fine sites below the gate are evaluated (the stand-in
     network is the exact UDF of the cloud, so those sites then hold it), and the
     counts move from filled to evaluated."""
-    _, pts = sphere(8000)
+    _, clean = sphere(8000)
+    rng = np.random.default_rng(1)
+    pts = clean + rng.normal(0, 0.008, clean.shape)  # noise >= 0.2 voxel: the pass runs
     pc = PointCloud.from_array(pts)
     grids = {}
 
@@ -144,8 +146,8 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
         return marching_cubes(udf, bounds, **kw)
 
     monkeypatch.setattr(R, "_extract", keep)
-    base = dict(resolution=RES, refine_threshold=None, outliers="off")
-    off = R.reconstruct(pc, R.ReconstructConfig.from_flat(**base))
+    base = dict(resolution=RES, refine_threshold=None, outliers="off", smooth=0)
+    off = R.reconstruct(pc, R.ReconstructConfig.from_flat(**base, refine_near=0))
     on = R.reconstruct(pc, R.ReconstructConfig.from_flat(**base, refine_near=1.5))
     co, cn = off.report["counts"], on.report["counts"]
     added = cn["queries_evaluated"] - co["queries_evaluated"]
@@ -162,6 +164,15 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
     changed = g_on != g_off
     assert 0 < changed.sum() <= added  # only re-evaluated sites move (a few keep their value)
     assert (g_off[changed] < 1.5 * h).all()  # and only sites the fill put below the gate
+    assert on.report["grid"]["noise"] >= R.NEAR_ZERO_NOISE * h
+    # on clean data the fill is near-exact by the zero set: no pass
+    a = R.reconstruct(
+        PointCloud.from_array(clean), R.ReconstructConfig.from_flat(**base, refine_near=0)
+    )
+    b = R.reconstruct(
+        PointCloud.from_array(clean), R.ReconstructConfig.from_flat(**base, refine_near=1.5)
+    )
+    assert a.report["counts"] == b.report["counts"]
 
 
 def test_output_in_input_frame_with_offset(standins):
