@@ -243,12 +243,10 @@ def _evaluate_near_zero(
     udf: np.ndarray,
     ev: _Evaluated,
     plan: QueryPlan,
-    norm: _Normalised,
-    pc: PointCloud,
+    tree: cKDTree,
     grid: Grid,
     cfg: ReconstructConfig,
-    predictor: Any,
-    prog: _Progress,
+    evaluate: Callable[[QueryPlan], _Evaluated],
 ) -> tuple[_Evaluated, int]:
     """Evaluate, in place in ``udf``, the filled sites below ``refine_near`` voxels
     (:func:`pipeline.planning.near_zero_plan`); the evaluations of both passes and
@@ -259,9 +257,7 @@ def _evaluate_near_zero(
     near = np.flatnonzero((flat < cfg.sampling.refine_near * grid.h) & ~evaluated)
     if len(near) == 0:
         return ev, 0
-    second = _evaluate(
-        near_zero_plan(norm.tree, grid, cfg, plan, near), norm, pc, grid, cfg, predictor, prog
-    )
+    second = evaluate(near_zero_plan(tree, grid, cfg, plan, near))
     flat[second.sites] = second.values
     both = _Evaluated(
         np.concatenate([ev.sites, second.sites]),
@@ -319,7 +315,15 @@ def _mesh_on_grid(
         n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
         if cfg.sampling.refine_near > 0 and data.noise >= NEAR_ZERO_NOISE * grid.h:
             udf_time += time.perf_counter() - t
-            ev, n_near = _evaluate_near_zero(udf, ev, plan, norm, pc, grid, cfg, predictor, prog)
+            ev, n_near = _evaluate_near_zero(
+                udf,
+                ev,
+                plan,
+                norm.tree,
+                grid,
+                cfg,
+                lambda p: _evaluate(p, norm, pc, grid, cfg, predictor, prog),
+            )
             n_filled -= n_near
             t = time.perf_counter()
     blur = smoothing_sigma(cfg.extract.smooth, data.noise, grid.h)
