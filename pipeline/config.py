@@ -262,6 +262,12 @@ class RadiusConfig:
         "not trigger refinement; the radius schedule on the paper's), 'denoised' (both), "
         "'paper' (plain PCA for both)",
     )
+    uniform_when_noisy: bool = _opt(
+        True,
+        "on noisy data (noise >= 0.2 voxel) the radius is r0 (s = 1) instead of the paper's "
+        "r0 s(sigma): there sigma ranks the noise, and s_min patches hold more noise than the "
+        "network was trained on; false: the paper's s(sigma) always",
+    )
     robust_sigma: bool = _opt(
         False,
         "sigma refit without points beyond 2.5 sqrt(l0) of the first plane (stray points "
@@ -275,6 +281,8 @@ class RadiusConfig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 _fail(name, v, "a finite number")
         object.__setattr__(self, "sigma_rule", _enum(SigmaRule, "sigma_rule", self.sigma_rule))
+        if not isinstance(self.uniform_when_noisy, bool):
+            _fail("uniform_when_noisy", self.uniform_when_noisy, "true or false")
         if not 0 <= self.noise_ratio <= 1:
             _fail("noise_ratio", self.noise_ratio, "in [0, 1]")
         if not self.r0 > 0:

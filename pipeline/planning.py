@@ -21,6 +21,7 @@ neighbour lists at 256 are never all in memory.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -43,6 +44,7 @@ from .queries import (
     refinement_sites,
 )
 from .radius import RadiusSchedule, fit_schedule
+from .scale import is_noisy
 
 __all__ = [
     "CHUNK",
@@ -196,6 +198,9 @@ def _adaptive(
     coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
     t = time.perf_counter()
     sched = _schedule(sigma, cfg)
+    uniform = cfg.radius.uniform_when_noisy and is_noisy(noise, grid.h)
+    if uniform:  # sigma ranks the noise here (pipeline.scale.is_noisy): s = 1
+        sched = dataclasses.replace(sched, s_max=1.0, s_min=1.0)
     # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
     # below the radius that still averages the data's noise (issue 14)
     floor = _noise_floor(cfg, noise)
@@ -241,6 +246,7 @@ def _adaptive(
         "neighbour_lists_truncated": int(nb.truncated.sum()),
         "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
         "sigma_rule": cfg.radius.sigma_rule.value,
+        "uniform_radius": bool(uniform),
         "sigma_noise": noise,
         "noise_floor": floor,
         "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),

@@ -44,7 +44,7 @@ from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
 from .report import counts as report_counts
-from .scale import DataScale, estimate_scale
+from .scale import DataScale, estimate_scale, is_noisy
 from .selfcheck import SelfCheck, check_tolerance, self_check
 from .smooth import smooth_field, smoothing_sigma
 from .snap import snap_to_points
@@ -63,12 +63,7 @@ ProgressCallback = Callable[[str, float], None]
 #: UDF written at fine sites that were neither evaluated nor filled (LoSF uses 10);
 #: the extractor treats values this large as "far from the surface".
 FAR = 10.0
-#: The near-zero pass (``sampling.refine_near``) runs where the data's noise is at
-#: least this fraction of a voxel. On clean data the kink fill is near-exact by the
-#: zero set and the pass bought nothing (fandisk clean CD x100 0.239 -> 0.238 for
-#: 2.4x the evaluations; a tiled clean t-shirt 3.7x); on EVAL ``noisy`` the auto
-#: grid puts the noise at 0.4 voxel.
-NEAR_ZERO_NOISE = 0.2
+
 # share of the progress bar per stage (read, patch, udf, extract)
 _SPAN = {"read": (0.0, 0.05), "patch": (0.05, 0.2), "udf": (0.2, 0.6), "extract": (0.6, 1.0)}
 
@@ -313,7 +308,10 @@ def _mesh_on_grid(
     n_filled = 0
     if cfg.mode is Mode.ADAPTIVE:
         n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
-        if cfg.sampling.refine_near > 0 and data.noise >= NEAR_ZERO_NOISE * grid.h:
+        # only on noisy data (pipeline.scale.is_noisy): on clean data the kink fill is
+        # near-exact by the zero set and the pass bought nothing (fandisk clean CD x100
+        # 0.239 -> 0.238 for 2.4x the evaluations; a tiled clean t-shirt 3.7x)
+        if cfg.sampling.refine_near > 0 and is_noisy(data.noise, grid.h):
             udf_time += time.perf_counter() - t
             ev, n_near = _evaluate_near_zero(
                 udf,

@@ -19,6 +19,7 @@ from scipy.spatial import Delaunay
 import pipeline.reconstruct as R
 from pipeline.io import PointCloud, PointCloudError
 from pipeline.metrics import mesh_metrics, sample_surface
+from pipeline.scale import NOISY_FRACTION
 
 RES = 64  # test resolution: r0 = 0.072, h = 0.019 (unit cube)
 
@@ -164,7 +165,7 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
     changed = g_on != g_off
     assert 0 < changed.sum() <= added  # only re-evaluated sites move (a few keep their value)
     assert (g_off[changed] < 1.5 * h).all()  # and only sites the fill put below the gate
-    assert on.report["grid"]["noise"] >= R.NEAR_ZERO_NOISE * h
+    assert on.report["grid"]["noise"] >= NOISY_FRACTION * h
     # on clean data the fill is near-exact by the zero set: no pass
     a = R.reconstruct(
         PointCloud.from_array(clean), R.ReconstructConfig.from_flat(**base, refine_near=0)
