@@ -113,8 +113,9 @@ def neighbourhood_variation(
             keep &= resid <= REJECT * np.sqrt(np.clip(lam[:, 0], 0.0, None))[row] + 1e-12
             cnt = np.bincount(row, keep, minlength=n)
             mean, cov = _moments(p, row, n, keep.astype(np.float64))
+        lam = np.linalg.eigvalsh(cov)  # once for every noise asked for
         for j, eps in enumerate(noises):
-            out[j, sl] = _variation(cov, cnt, eps)
+            out[j, sl] = _sigma(lam, cnt, eps)
     return out if isinstance(noise, tuple) else out[0]
 
 
@@ -138,10 +139,15 @@ def _moments(
     return mean, s2 / cnt[:, :, None] - mean[:, :, None] * mean[:, None, :]
 
 
-def _variation(cov: np.ndarray, cnt: np.ndarray, noise: float = 0.0) -> np.ndarray:
-    """l0 / (l0 + l1 + l2) of (m, 3, 3) covariances less ``noise**2`` on each
-    eigenvalue; 0 under 3 points or no spread."""
-    lam = np.clip(np.linalg.eigvalsh(cov) - float(noise) ** 2, 0.0, None)
+def _variation(cov: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+    """l0 / (l0 + l1 + l2) of (m, 3, 3) covariances; 0 under 3 points or no spread."""
+    return _sigma(np.linalg.eigvalsh(cov), cnt, 0.0)
+
+
+def _sigma(eigenvalues: np.ndarray, cnt: np.ndarray, noise: float) -> np.ndarray:
+    """l0 / (l0 + l1 + l2) of (m, 3) ascending covariance eigenvalues less
+    ``noise**2`` on each; 0 under 3 points or no spread."""
+    lam = np.clip(eigenvalues - float(noise) ** 2, 0.0, None)
     tot = lam.sum(axis=1)
     ok = (cnt >= 3) & (tot > 0)
     return np.where(ok, lam[:, 0] / np.where(ok, tot, 1.0), 0.0)

@@ -226,12 +226,12 @@ def _adaptive(
             cnb = gather_neighbours(tree, grid.xyz(children[sl]), radius=r_child, k=k)
             yield children[sl], cnb, child_radius[sl], child_dup[sl]
 
-    # each fine site's coarse cell corner (even indices): its radius and padding rule
-    m = grid.shape[0]
-    coarse_rows = np.full(((m + 1) // 2) ** 3, -1, dtype=np.int64)
-    coarse_rows[_coarse_cell(coarse, m)] = np.arange(n_coarse)
-
     def site_radius(sites: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # each fine site's coarse cell corner (even indices): its radius and padding
+        # rule; the lookup is built only for a run that asks (the near-zero pass)
+        m = grid.shape[0]
+        coarse_rows = np.full(((m + 1) // 2) ** 3, -1, dtype=np.int64)
+        coarse_rows[_coarse_cell(coarse, m)] = np.arange(n_coarse)
         row = coarse_rows[_coarse_cell(sites, m)]
         fallback = max(r0, floor)  # a cell whose corner was not near the surface
         r = np.where(row >= 0, radius[np.maximum(row, 0)], fallback)

@@ -303,30 +303,29 @@ def _mesh_on_grid(
     ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)
 
     t = time.perf_counter()
-    udf_time = 0.0
     udf, known = scatter_values(grid.shape, ev.sites, ev.values, far=FAR)
     n_filled = 0
     if cfg.mode is Mode.ADAPTIVE:
         n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
-        # only on noisy data (pipeline.scale.is_noisy): on clean data the kink fill is
-        # near-exact by the zero set and the pass bought nothing (fandisk clean CD x100
-        # 0.239 -> 0.238 for 2.4x the evaluations; a tiled clean t-shirt 3.7x)
-        if cfg.sampling.refine_near > 0 and is_noisy(data.noise, grid.h):
-            udf_time += time.perf_counter() - t
-            ev, n_near = _evaluate_near_zero(
-                udf,
-                ev,
-                plan,
-                norm.tree,
-                grid,
-                cfg,
-                lambda p: _evaluate(p, norm, pc, grid, cfg, predictor, prog),
-            )
-            n_filled -= n_near
-            t = time.perf_counter()
+    fill_time = time.perf_counter() - t
+    # only on noisy data (pipeline.scale.is_noisy): on clean data the kink fill is
+    # near-exact by the zero set and the pass bought nothing (fandisk clean CD x100
+    # 0.239 -> 0.238 for 2.4x the evaluations; a tiled clean t-shirt 3.7x)
+    if cfg.mode is Mode.ADAPTIVE and cfg.sampling.refine_near > 0 and is_noisy(data.noise, grid.h):
+        ev, n_near = _evaluate_near_zero(
+            udf,
+            ev,
+            plan,
+            norm.tree,
+            grid,
+            cfg,
+            lambda p: _evaluate(p, norm, pc, grid, cfg, predictor, prog),
+        )
+        n_filled -= n_near
+    t = time.perf_counter()
     blur = smoothing_sigma(cfg.extract.smooth, data.noise, grid.h)
     udf = smooth_field(udf, blur, grid.h)
-    udf_time += ev.udf_seconds + time.perf_counter() - t
+    udf_time = ev.udf_seconds + fill_time + time.perf_counter() - t
     prog("udf", 1.0)
 
     t = time.perf_counter()
