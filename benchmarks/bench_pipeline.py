@@ -73,7 +73,7 @@ class _ZeroUDF:
     k = 128
     info = {"name": "stub (patch-only)"}
 
-    def predict(self, queries, patches, *, progress=None):
+    def predict(self, queries, patches, *, weights=None, progress=None):
         return np.zeros(len(queries), dtype=np.float32)
 
 

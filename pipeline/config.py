@@ -268,6 +268,13 @@ class RadiusConfig:
         "r0 s(sigma): there sigma ranks the noise, and s_min patches hold more noise than the "
         "network was trained on; false: the paper's s(sigma) always",
     )
+    centroid_pad_when_noisy: bool = _opt(
+        False,
+        "on noisy data (noise >= 0.2 voxel) every short patch is padded with its centroid "
+        "(the baseline's rule) instead of duplicating its points where sigma > p60: there "
+        "sigma ranks the noise, so the paper's rule picks the padding at random; false: the "
+        "paper's rule always",
+    )
     robust_sigma: bool = _opt(
         False,
         "sigma refit without points beyond 2.5 sqrt(l0) of the first plane (stray points "
@@ -281,8 +288,9 @@ class RadiusConfig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 _fail(name, v, "a finite number")
         object.__setattr__(self, "sigma_rule", _enum(SigmaRule, "sigma_rule", self.sigma_rule))
-        if not isinstance(self.uniform_when_noisy, bool):
-            _fail("uniform_when_noisy", self.uniform_when_noisy, "true or false")
+        for name in ("uniform_when_noisy", "centroid_pad_when_noisy"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(name, getattr(self, name), "true or false")
         if not 0 <= self.noise_ratio <= 1:
             _fail("noise_ratio", self.noise_ratio, "in [0, 1]")
         if not self.r0 > 0:

@@ -15,6 +15,13 @@ shrunk radius never leaves a query without support), resampled to exactly K:
 * fewer than K where sigma is high: the existing points are duplicated cyclically;
   on a curved or creased patch the centroid lies off the surface (inside the bend)
   and would act as a fake point pulling the predicted distance down.
+
+Padding only repeats points, so :func:`build_sets` gives the same patches as
+weighted sets: each distinct point once with its number of copies (a 20-point
+patch padded with 108 centroids is 21 slots). The network evaluates them with
+the per-point work done once per distinct point
+(:meth:`pipeline.udf.UDFPredictor.predict` with ``weights``); the pipeline uses
+these, :func:`build_patches` is the K-slot reference (and the training data's form).
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ import numpy as np
 
 from .queries import Neighbours
 
-__all__ = ["build_patches", "hashed_uniform", "lattice_keys", "resample_columns"]
+__all__ = ["build_patches", "build_sets", "hashed_uniform", "lattice_keys", "resample_columns"]
 
 _MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -108,6 +115,103 @@ def resample_columns(
     return cols, centroid if m else np.zeros((0, k), bool)
 
 
+def _selection(
+    neighbours: Neighbours,
+    radius: np.ndarray | float,
+    duplicate: np.ndarray | bool,
+    min_points: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per query: the points of its patch (a prefix of its sorted list), whether it
+    pads by duplication, and the rows that have any point."""
+    m = len(neighbours)
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
+    dup = np.broadcast_to(np.asarray(duplicate, dtype=bool), (m,))
+    avail = np.isfinite(neighbours.dist).sum(axis=1)
+    counts = np.maximum(neighbours.count_within(r), np.minimum(avail, min_points))
+    return counts, dup, np.flatnonzero(counts > 0)
+
+
+def _centroids(pts: np.ndarray, index: np.ndarray, c: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(len(rows), 3) float32 centroid of the first ``c`` listed points of each row of
+    ``index`` (summed over the (row, column) pairs inside each patch only)."""
+    gc = index.shape[1]
+    cc = np.minimum(c[rows], gc)
+    rr, col = np.nonzero(np.arange(gc)[None, :] < cc[:, None])
+    p = np.take(pts, index[rows][rr, col], axis=0)
+    centre = np.zeros((len(rows), 3), dtype=np.float32)
+    for i in range(3):
+        centre[:, i] = np.bincount(rr, p[:, i], minlength=len(rows)) / cc
+    return centre
+
+
+def build_sets(
+    points: np.ndarray,
+    neighbours: Neighbours,
+    radius: np.ndarray | float,
+    *,
+    k: int = 128,
+    duplicate: np.ndarray | bool = False,
+    min_points: int = 6,
+    rng: np.random.Generator | None = None,
+    site_keys: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The patches of :func:`build_patches` as weighted sets (same arguments).
+
+    Returns
+    -------
+    points : (m, s, 3) float32
+        s = min(K, longest patch + 1) slots: a patch's distinct points (a
+        centroid-padded one: its points, then the centroid), then copies of its
+        first slot.
+    weights : (m, s) float32
+        Copies of each slot in the K-slot patch (a row sums to K; 0 for the
+        trailing copies, and for the whole row of an empty list).
+    counts : (m,) int64
+        As :func:`build_patches` (0: empty list, callers drop such queries).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    m = len(neighbours)
+    counts, dup, rows = _selection(neighbours, radius, duplicate, min_points)
+    if len(rows) == 0:
+        return np.zeros((m, 1, 3), np.float32), np.zeros((m, 1), np.float32), counts
+    c = counts[rows]
+    d = dup[rows]
+    big = c > k
+    s = k if big.any() else int(min(k, (c + (~d)).max()))
+    slot = np.arange(s, dtype=np.int64)[None, :]
+    pts = np.asarray(points, dtype=np.float32)
+    index = neighbours.index[rows, : min(s, neighbours.index.shape[1])]
+    if index.shape[1] < s:
+        index = np.pad(index, ((0, 0), (0, s - index.shape[1])))
+    cs = c[:, None]
+    # duplicated patches: slot j of the K is column j % c, so column j has
+    # K // c copies, one more for j < K % c; centroid-padded: one each, then K - c
+    w_dup = np.where(slot < cs, k // cs + (slot < k % cs), 0)
+    w_cen = np.where(slot < cs, 1, np.where(slot == cs, k - cs, 0))
+    weights = np.where(d[:, None], w_dup, w_cen).astype(np.float32)
+    ids = np.where(slot < cs, index, index[:, :1])
+    crow = np.flatnonzero(~d & ~big & (c < k))
+    if len(crow):  # the centroid slot: appended to the point table, one gather for all
+        ids[crow, c[crow]] = len(pts) + np.arange(len(crow))
+        pts = np.concatenate([pts, _centroids(pts, index[:, : min(s, k)], c, crow)])
+    brow = np.flatnonzero(big)
+    if len(brow):  # longer than K: the random K-subset of build_patches, one copy each
+        sk = None if site_keys is None else np.asarray(site_keys)[rows[brow]]
+        cols, _ = resample_columns(c[brow], k=k, duplicate=d[brow], rng=rng, keys=sk)
+        g = int(c[brow].max())
+        lists = neighbours.index[rows[brow], :g]
+        ids[brow] = np.take_along_axis(lists, cols, axis=1)
+        weights[brow] = 1.0
+    patch = np.take(pts, ids, axis=0)
+    if len(rows) == m:
+        return patch, weights, counts
+    out = np.zeros((m, s, 3), dtype=np.float32)
+    out[rows] = patch
+    w_out = np.zeros((m, s), dtype=np.float32)
+    w_out[rows] = weights
+    return out, w_out, counts
+
+
 def build_patches(
     points: np.ndarray,
     neighbours: Neighbours,
@@ -150,14 +254,9 @@ def build_patches(
     """
     rng = np.random.default_rng(0) if rng is None else rng
     m = len(neighbours)
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
-    dup = np.broadcast_to(np.asarray(duplicate, dtype=bool), (m,))
-    avail = np.isfinite(neighbours.dist).sum(axis=1)
-    counts = np.maximum(neighbours.count_within(r), np.minimum(avail, min_points))
-    ok = counts > 0
-    if not ok.any():
+    counts, dup, rows = _selection(neighbours, radius, duplicate, min_points)
+    if len(rows) == 0:
         return np.zeros((m, k, 3), dtype=np.float32), counts
-    rows = np.flatnonzero(ok) if not ok.all() else np.arange(m)
     g = int(counts.max())  # the patch points are a prefix of the sorted lists
     c = counts[rows]
     d = dup[rows]
@@ -182,16 +281,9 @@ def build_patches(
         cen[special] = scen
     crow = np.flatnonzero(cen.any(axis=1))
     if len(crow):
-        # centroids of the patches' own points (columns < count), summed over the
-        # (row, column) pairs inside each patch only, appended to the point table so
-        # that one gather builds every patch
-        gc = min(g, k)
-        cc = np.minimum(c[crow], gc)
-        rr, col = np.nonzero(np.arange(gc)[None, :] < cc[:, None])
-        p = np.take(pts, index[crow, :gc][rr, col], axis=0)
+        # centroids appended to the point table, so that one gather builds every patch
         centre = np.zeros((nr, 3), dtype=np.float32)
-        for i in range(3):
-            centre[crow, i] = np.bincount(rr, p[:, i], minlength=len(crow)) / cc
+        centre[crow] = _centroids(pts, index[:, : min(g, k)], c, crow)
         pts = np.concatenate([pts, centre])
     patch = np.take(pts, ids, axis=0)
     if len(rows) == m:

@@ -198,7 +198,8 @@ def _adaptive(
     coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
     t = time.perf_counter()
     sched = _schedule(sigma, cfg)
-    uniform = cfg.radius.uniform_when_noisy and is_noisy(noise, grid.h)
+    noisy = is_noisy(noise, grid.h)
+    uniform = cfg.radius.uniform_when_noisy and noisy
     if uniform:  # sigma ranks the noise here (pipeline.scale.is_noisy): s = 1
         sched = dataclasses.replace(sched, s_max=1.0, s_min=1.0)
     # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
@@ -206,6 +207,8 @@ def _adaptive(
     floor = _noise_floor(cfg, noise)
     radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
     duplicate = sigma > sched.p60
+    if noisy and cfg.radius.centroid_pad_when_noisy:
+        duplicate[:] = False
     thr = cfg.sampling.refine_threshold
     parents = np.flatnonzero(sigma_refine > (np.inf if thr is None else thr))
     children, owner = refinement_sites(grid, coarse[parents], priority=sigma_refine[parents])
@@ -247,7 +250,11 @@ def _adaptive(
         "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
         "sigma_rule": cfg.radius.sigma_rule.value,
         "uniform_radius": bool(uniform),
-        "sigma_noise": noise,
+        # the noise taken off sigma's eigenvalues (radius schedule, refinement test)
+        "sigma_noise_taken_off": dict(
+            zip(("radius", "refine"), _sigma_noises(cfg, noise), strict=True)
+        ),
+        "centroid_padding": bool(noisy and cfg.radius.centroid_pad_when_noisy),
         "noise_floor": floor,
         "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),
     }

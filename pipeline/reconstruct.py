@@ -39,7 +39,7 @@ from .jsonutil import jsonable
 from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
 from .outliers import find_outliers
-from .patches import build_patches
+from .patches import build_sets
 from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
@@ -202,7 +202,7 @@ def _evaluate(
             patch_time += time.perf_counter() - t
             break
         sites, nb, radius, duplicate = item
-        patches, counts = build_patches(
+        patches, weights, counts = build_sets(
             norm.points,
             nb,
             radius,
@@ -213,13 +213,14 @@ def _evaluate(
         )
         ok = counts > 0
         if not ok.all():  # sites with no point in reach are left to the fill
-            sites, patches = sites[ok], patches[ok]
+            sites, patches, weights = sites[ok], patches[ok], weights[ok]
         queries = grid.xyz(sites).astype(np.float32)
         patch_time += time.perf_counter() - t
         t = time.perf_counter()
         pred = predictor.predict(
             queries,
             patches,
+            weights=weights,
             progress=lambda f, a=n_done, b=len(sites): prog("udf", frac(a + f * b)),
         )
         all_sites.append(sites)

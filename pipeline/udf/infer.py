@@ -125,7 +125,15 @@ class UDFPredictor:
             self._executor_size = workers
         return self._executor
 
-    def _run(self, q: np.ndarray, p: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
+    def _run(
+        self,
+        q: np.ndarray,
+        p: np.ndarray,
+        w: np.ndarray | None,
+        out: np.ndarray,
+        start: int,
+        stop: int,
+    ) -> None:
         """Values of rows [start, stop) into ``out`` (inference and autocast are
         thread-local: entered here, in whichever thread runs the chunk)."""
         autocast = torch.autocast(
@@ -136,11 +144,17 @@ class UDFPredictor:
         with torch.inference_mode(), autocast:
             qt = torch.from_numpy(q[start:stop]).to(self.device)
             pt = torch.from_numpy(p[start:stop]).to(self.device)
+            wt = None
+            if w is not None:  # the chunk's rows are sorted by used slots: cut to them
+                wc = w[start:stop]
+                used = int(np.flatnonzero(wc.any(axis=0)).max(initial=0)) + 1
+                wt = torch.from_numpy(np.ascontiguousarray(wc[:, :used])).to(self.device)
+                pt = pt[:, :used]
             if self._fast is not None:
-                u = self._fast(qt, pt)
+                u = self._fast(qt, pt, wt)
             else:
-                qn, pn, scale = normalise_patches(qt, pt)
-                u = self.model(qn, pn) * scale
+                qn, pn, scale = normalise_patches(qt, pt, weights=wt)
+                u = self.model(qn, pn, wt) * scale
             out[start:stop] = u.float().cpu().numpy()
 
     def predict(
@@ -148,6 +162,7 @@ class UDFPredictor:
         queries: np.ndarray,
         patches: np.ndarray,
         *,
+        weights: np.ndarray | None = None,
         progress: Callable[[float], None] | None = None,
     ) -> np.ndarray:
         """UDF at each query, in the world units of the inputs.
@@ -156,7 +171,13 @@ class UDFPredictor:
         ----------
         queries : (m, 3) float32
         patches : (m, K, 3) float32
-            The K points of each query's patch (neighbours within r, resampled).
+            The K points of each query's patch (neighbours within r, resampled);
+            with ``weights``, (m, s, 3), s <= K: each patch as a weighted set.
+        weights : (m, s) float32, optional
+            Copies of each slot (rows sum to K; 0 after a row's last point), as
+            :func:`pipeline.patches.build_sets` makes them: the same values as
+            the K-slot patches they expand to, with the per-point work done
+            once per distinct point.
         progress : callable(fraction), optional
             Called after each chunk with the fraction done; may raise to abort.
 
@@ -165,14 +186,26 @@ class UDFPredictor:
         (m,) float32
         """
         q = np.ascontiguousarray(queries, dtype=np.float32)
-        p = np.ascontiguousarray(patches, dtype=np.float32)
+        p = np.asarray(patches, dtype=np.float32)
         if q.ndim != 2 or q.shape[1] != 3:
             raise ValueError(f"queries must be (m, 3), got {q.shape}")
-        if p.ndim != 3 or p.shape[1:] != (self.k, 3) or p.shape[0] != q.shape[0]:
-            raise ValueError(
-                f"patches must be (m, {self.k}, 3) with m = {q.shape[0]}, got {p.shape}"
-            )
+        slots = p.shape[1] if p.ndim == 3 else -1
+        ok = slots == self.k if weights is None else 1 <= slots <= self.k
+        if p.ndim != 3 or p.shape[2] != 3 or not ok or p.shape[0] != q.shape[0]:
+            want = f"(m, {self.k}, 3)" if weights is None else f"(m, s <= {self.k}, 3)"
+            raise ValueError(f"patches must be {want} with m = {q.shape[0]}, got {p.shape}")
         m = q.shape[0]
+        w = None
+        order = None
+        if weights is not None:
+            w = np.asarray(weights, dtype=np.float32)
+            if w.shape != p.shape[:2]:
+                raise ValueError(f"weights must be {p.shape[:2]}, got {w.shape}")
+            # rows sorted by used slots, so that each chunk is cut to few of them
+            used = np.where(w > 0, np.arange(1, w.shape[1] + 1, dtype=np.int32), 0).max(axis=1)
+            order = np.argsort(used, kind="stable")
+            q, p, w = q[order], p[order], w[order]
+        p = np.ascontiguousarray(p)
         out = np.empty(m, dtype=np.float32)
         chunk = self.chunk or self._auto_chunk()
         workers = self._workers()
@@ -183,7 +216,7 @@ class UDFPredictor:
                 stop = min(start + step, m)
                 size = -(-(stop - start) // workers)  # the last step split evenly too
                 ends = [(a, min(a + size, stop)) for a in range(start, stop, size)]
-                futures = [pool.submit(self._run, q, p, out, a, b) for a, b in ends]
+                futures = [pool.submit(self._run, q, p, w, out, a, b) for a, b in ends]
                 for f, (_, b) in zip(futures, ends, strict=True):
                     f.result()
                     if progress is not None:
@@ -191,11 +224,15 @@ class UDFPredictor:
         else:
             for start in range(0, m, chunk):
                 stop = min(start + chunk, m)
-                self._run(q, p, out, start, stop)
+                self._run(q, p, w, out, start, stop)
                 if progress is not None:
                     progress(stop / m)
         if m == 0 and progress is not None:
             progress(1.0)
+        if order is not None:
+            unsorted = np.empty_like(out)
+            unsorted[order] = out
+            out = unsorted
         return out
 
 

@@ -11,7 +11,7 @@ from .config import ModelConfig
 
 
 def normalise_patches(
-    queries: Tensor, patches: Tensor, *, eps: float = 1e-12
+    queries: Tensor, patches: Tensor, *, weights: Tensor | None = None, eps: float = 1e-12
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Centre and scale each patch as LoSF does, independently of every other patch.
 
@@ -23,6 +23,11 @@ def normalise_patches(
     ----------
     queries : (m, 3) float
     patches : (m, k, 3) float
+    weights : (m, s) float, optional
+        A patch given as a weighted set (:func:`pipeline.patches.build_sets`): slot
+        j stands for ``weights[:, j]`` copies of its point, the weights of a row sum
+        to K, and a slot of weight 0 repeats a point of the row. The result is the
+        one of the K-slot patch the set expands to.
 
     Returns
     -------
@@ -30,7 +35,13 @@ def normalise_patches(
     pn : (m, k, 3) float
     scale : (m,) float
     """
-    centre = (queries + patches.sum(dim=1)) / (patches.shape[1] + 1)  # no (m, k+1, 3) copy
+    if weights is None:
+        n = patches.shape[1]
+        total = patches.sum(dim=1)
+    else:
+        n = weights[:1].sum()
+        total = torch.einsum("mk,mki->mi", weights, patches)
+    centre = (queries + total) / (n + 1)  # no (m, k+1, 3) copy
     qc = queries - centre
     pc = patches - centre[:, None, :]
     scale = torch.maximum(qc.norm(dim=-1), pc.norm(dim=-1).amax(dim=1)).clamp_min(eps)
@@ -38,12 +49,26 @@ def normalise_patches(
     return qc * inv, pc * inv[:, :, None], scale
 
 
+def sorted_nearest(dist: Tensor, n: int, weights: Tensor | None = None) -> Tensor:
+    """The ``n`` smallest query-to-point distances of each patch, ascending; of a
+    weighted set (see :func:`normalise_patches`), those of the patch it expands to."""
+    if weights is None:
+        return torch.topk(dist, n, dim=1, largest=False, sorted=True).values
+    d, order = torch.sort(dist, dim=1)
+    ends = torch.cumsum(torch.gather(weights, 1, order), dim=1)
+    rank = torch.arange(n, dtype=ends.dtype, device=ends.device).expand(len(d), n).contiguous()
+    pick = torch.searchsorted(ends, rank, right=True).clamp_max_(d.shape[1] - 1)
+    return torch.gather(d, 1, pick)
+
+
 N_GEO = 12  # geometric features per patch (see geometric_features)
 QUADRIC_FEATURE = 9  # index of the quadric-fit distance among them
 
 
 @torch.no_grad()
-def geometric_features(qn: Tensor, pn: Tensor, *, local_sigma: float = 0.3) -> Tensor:
+def geometric_features(
+    qn: Tensor, pn: Tensor, *, weights: Tensor | None = None, local_sigma: float = 0.3
+) -> Tensor:
     """Rotation-invariant fits of the patch, fed to the network as plain (detached) inputs.
 
     A PointNet has to rediscover least-squares normals from scratch, and on clean,
@@ -65,6 +90,9 @@ def geometric_features(qn: Tensor, pn: Tensor, *, local_sigma: float = 0.3) -> T
     ----------
     qn : (b, 3) float
     pn : (b, k, 3) float
+    weights : (b, s) float, optional
+        A weighted set (see :func:`normalise_patches`): every sum over the points
+        counts each slot ``weights`` times.
 
     Returns
     -------
@@ -72,15 +100,20 @@ def geometric_features(qn: Tensor, pn: Tensor, *, local_sigma: float = 0.3) -> T
     """
     with torch.autocast(pn.device.type, enabled=False):  # eigh and solve need fp32
         dt = torch.float64 if pn.dtype == torch.float64 else torch.float32
-        return _geometric_features(qn.to(dt), pn.to(dt), local_sigma)
+        m = None if weights is None else weights.to(dt)
+        return _geometric_features(qn.to(dt), pn.to(dt), m, local_sigma)
 
 
-def _geometric_features(qn: Tensor, pn: Tensor, local_sigma: float) -> Tensor:
+def _geometric_features(qn: Tensor, pn: Tensor, m: Tensor | None, local_sigma: float) -> Tensor:
     eps = 1e-12
     b, k, _ = pn.shape
-    c = pn.mean(dim=1)
+    if m is None:
+        m = torch.ones(b, k, dtype=pn.dtype, device=pn.device)
+    else:
+        k = m[:1].sum()  # the K of the expanded patch
+    c = torch.einsum("bk,bki->bi", m, pn) / k
     x = pn - c[:, None, :]
-    cov = torch.einsum("bki,bkj->bij", x, x) / k
+    cov = torch.einsum("bk,bki,bkj->bij", m, x, x) / k
     ev, vec = torch.linalg.eigh(cov)  # ascending; column 0 = normal
     n = vec[..., 0]
     dq = qn - c
@@ -89,7 +122,7 @@ def _geometric_features(qn: Tensor, pn: Tensor, local_sigma: float) -> Tensor:
     lam = ev.clamp_min(0)
     ratios = lam / (lam.sum(-1, keepdim=True) + eps)
     d2 = ((pn - qn[:, None, :]) ** 2).sum(-1)
-    w = torch.exp(-d2 / (2 * local_sigma**2))
+    w = torch.exp(-d2 / (2 * local_sigma**2)) * m
     ws = w.sum(1) + eps
     cw = (w[..., None] * pn).sum(1) / ws[:, None]
     xw = pn - cw[:, None, :]
@@ -101,9 +134,12 @@ def _geometric_features(qn: Tensor, pn: Tensor, local_sigma: float) -> Tensor:
     loc = torch.einsum("bki,bij->bkj", x, vec)  # (h, v, u) in the PCA frame
     h, v, u = loc.unbind(-1)
     a = torch.stack([u * u, u * v, v * v, u, v, torch.ones_like(u)], dim=-1)
-    ata = torch.einsum("bki,bkj->bij", a, a) + 1e-5 * torch.eye(6, dtype=pn.dtype, device=pn.device)
-    coef = torch.linalg.solve(ata, torch.einsum("bki,bk->bi", a, h)[..., None])[..., 0]
-    resid = (torch.einsum("bki,bi->bk", a, coef) - h).abs().mean(1)
+    am = a * m[..., None]
+    ata = torch.einsum("bki,bkj->bij", am, a) + 1e-5 * torch.eye(
+        6, dtype=pn.dtype, device=pn.device
+    )
+    coef = torch.linalg.solve(ata, torch.einsum("bki,bk->bi", am, h)[..., None])[..., 0]
+    resid = ((torch.einsum("bki,bi->bk", a, coef) - h).abs() * m).sum(1) / k
     ql = dq[:, None, :] @ vec
     hq_l, vq, uq = ql[:, 0].unbind(-1)
     ca, cb, cc, cd, ce, cf = coef.unbind(-1)
@@ -178,7 +214,7 @@ class LocalUDFNet(nn.Module):
                 self.head[-1].bias.zero_()
         self.out = nn.Softplus(beta=cfg.out_beta)
 
-    def forward(self, qn: Tensor, pn: Tensor) -> Tensor:
+    def forward(self, qn: Tensor, pn: Tensor, weights: Tensor | None = None) -> Tensor:
         """UDF in normalised units.
 
         Parameters
@@ -187,6 +223,11 @@ class LocalUDFNet(nn.Module):
             Normalised queries (see :func:`normalise_patches`).
         pn : (b, k, 3) float
             Normalised patch points.
+        weights : (b, s) float, optional
+            ``pn`` is a weighted set (see :func:`normalise_patches`): the value is the
+            one of the K-slot patch it expands to. Max pools see each point once
+            whatever its weight, the attention weighs a point by its copies, and
+            the sorted distances and the fits count the copies.
 
         Returns
         -------
@@ -204,15 +245,17 @@ class LocalUDFNet(nn.Module):
         h += self.point3_global(g)[:, None, :]
         h = relu_(h)
         g = h.amax(dim=1)  # (b, w)
-        geo = [geometric_features(qn, pn)] if self.n_geo else []
+        geo = [geometric_features(qn, pn, weights=weights)] if self.n_geo else []
         t = act(self.query1(torch.cat([qn, g, *geo], dim=-1)))
         t = act(self.query2(t))
         key = self.att_q(t) @ self.att_k.weight  # (b, w): W_k^T W_q t
         scores = torch.bmm(h, key[:, :, None])[..., 0] / math.sqrt(h.shape[-1])
+        if weights is not None:  # softmax over the copies: exp(s + log m)
+            scores = scores + torch.log(weights)
         att = torch.softmax(scores, dim=1)
         pooled = torch.bmm(att[:, None, :], h)[:, 0]
         a = self.att_v(pooled)
-        near = torch.topk(dist, self.config.n_sorted, dim=1, largest=False, sorted=True).values
+        near = sorted_nearest(dist, self.config.n_sorted, weights)
         z = self.head(torch.cat([a, g, t, near, *geo], dim=-1))
         if self.skip is not None:
             z = z + self.skip(geo[0])
@@ -313,32 +356,43 @@ class FusedUDF:
             self.beta = float(model.out.beta)
             self.threshold = float(model.out.threshold)
 
-    def __call__(self, queries: Tensor, patches: Tensor) -> Tensor:
+    def __call__(self, queries: Tensor, patches: Tensor, weights: Tensor | None = None) -> Tensor:
         """UDF in world units.
 
         Parameters
         ----------
         queries : (b, 3) float32
         patches : (b, k, 3) float32
+        weights : (b, s) float32, optional
+            ``patches`` is a weighted set of s <= K slots (see
+            :func:`normalise_patches`; weight-0 slots at the end of a row). The
+            per-point MLP then runs on each row's used slots only, in blocks of
+            rows of similar size: a patch of 20 points padded with 108 copies
+            of its centroid costs 21 slots instead of 128.
 
         Returns
         -------
         (b,) float32
         """
         b, k, _ = patches.shape
-        qn, pn, scale = normalise_patches(queries, patches)
+        qn, pn, scale = normalise_patches(queries, patches, weights=weights)
         vec = pn - qn[:, None, :]
         dist = vec.norm(dim=-1)
-        x = torch.cat([pn, vec, dist[..., None]], dim=-1).view(b * k, 7)
-        near = torch.topk(dist, self.n_sorted, dim=1, largest=False, sorted=True).values
-        geo = geometric_features(qn, pn) if self.model.n_geo else qn[:, :0]
+        x = torch.cat([pn, vec, dist[..., None]], dim=-1)
+        near = sorted_nearest(dist, self.n_sorted, weights)
+        geo = geometric_features(qn, pn, weights=weights) if self.model.n_geo else qn[:, :0]
         tok = torch.empty(b, 3 * self.w1.shape[0], dtype=torch.float32, device=queries.device)
         pooled, g_out, t_out = tok.chunk(3, dim=1)
-        for s0 in range(0, b, self.block):
-            s1 = min(s0 + self.block, b)
-            self._block(
-                x[s0 * k : s1 * k], qn[s0:s1], geo[s0:s1], pooled[s0:s1], g_out[s0:s1], t_out[s0:s1]
-            )
+        if weights is None:
+            flat = x.view(b * k, 7)
+            for s0 in range(0, b, self.block):
+                s1 = min(s0 + self.block, b)
+                self._block(
+                    flat[s0 * k : s1 * k], None, qn[s0:s1], geo[s0:s1],
+                    pooled[s0:s1], g_out[s0:s1], t_out[s0:s1],
+                )  # fmt: skip
+        else:
+            self._sets(x, weights, qn, geo, pooled, g_out, t_out)
         z = torch.relu_(torch.addmm(self.h1b, torch.cat([tok, near, geo], dim=1), self.h1w))
         z = torch.relu_(torch.addmm(self.h2b, z, self.h2w))
         z = torch.addmm(self.h3b, z, self.h3w)
@@ -346,20 +400,61 @@ class FusedUDF:
             z = torch.addmm(z, geo, self.skw).add_(self.skb)
         return torch.nn.functional.softplus(z[:, 0], self.beta, self.threshold) * scale
 
-    def _block(
-        self, x: Tensor, qn: Tensor, geo: Tensor, pooled: Tensor, g_out: Tensor, t_out: Tensor
+    def _sets(
+        self,
+        x: Tensor,
+        weights: Tensor,
+        qn: Tensor,
+        geo: Tensor,
+        pooled: Tensor,
+        g_out: Tensor,
+        t_out: Tensor,
     ) -> None:
-        s, k = qn.shape[0], self.k
+        """The per-point part of weighted sets: rows grouped by used slots (rounded up
+        to 8), each block of about ``block`` x K point rows cut to that width."""
+        b, s, _ = x.shape
+        used = weights > 0
+        size = torch.where(used, torch.arange(1, s + 1, device=x.device), 0).amax(dim=1)
+        # widths rounded up to a multiple of 8 slots: few distinct block shapes
+        width = ((size.clamp_min(1) + 7) // 8 * 8).clamp_max(s)
+        order = torch.argsort(width, stable=True)
+        widths, counts = torch.unique_consecutive(width[order], return_counts=True)
+        logw = torch.log(weights)
+        rows = self.block * self.k  # point rows per block, as in the K-slot path
+        start = 0
+        for wd, n in zip(widths.tolist(), counts.tolist(), strict=True):
+            per = max(1, rows // wd)
+            for s0 in range(start, start + n, per):
+                idx = order[s0 : min(s0 + per, start + n)]
+                out = [x.new_empty(len(idx), pooled.shape[1]) for _ in range(3)]
+                self._block(x[idx, :wd].reshape(-1, 7), logw[idx, :wd], qn[idx], geo[idx], *out)
+                pooled[idx], g_out[idx], t_out[idx] = out
+            start += n
+
+    def _block(
+        self,
+        x: Tensor,
+        logw: Tensor | None,
+        qn: Tensor,
+        geo: Tensor,
+        pooled: Tensor,
+        g_out: Tensor,
+        t_out: Tensor,
+    ) -> None:
+        s = qn.shape[0]
         h = _linear_relu(x, self.w1, self.b1).to(self.dtype)
         h = _linear_relu(h, self.w2, self.b2)
-        g = _amax_nonneg(h.view(s, k, -1)).float()
+        g = _amax_nonneg(h.view(s, -1, h.shape[1])).float()
         c3 = torch.addmm(self.b3, g, self.w3g).to(self.dtype)
-        h = torch.mm(h, self.w3t).view(s, k, -1).add_(c3[:, None, :]).relu_()
+        h = torch.mm(h, self.w3t).view(s, -1, h.shape[1]).add_(c3[:, None, :]).relu_()
         g = _amax_nonneg(h).float()
         t = torch.relu_(torch.addmm(self.q1b, torch.cat([qn, g, geo], dim=1), self.q1w))
         t = torch.relu_(torch.addmm(self.q2b, t, self.q2w))
         key = torch.addmm(self.kb, t, self.kw).to(self.dtype)
-        att = torch.softmax(torch.bmm(h, key[:, :, None])[..., 0].float(), dim=1)
+        scores = torch.bmm(h, key[:, :, None])[..., 0].float()
+        if logw is not None:  # softmax over the copies of each point
+            scores = scores.add_(logw)
+        att = torch.softmax(scores, dim=1)
         pooled.copy_(torch.bmm(att.to(self.dtype)[:, None, :], h)[:, 0])
         g_out.copy_(g)
         t_out.copy_(t)

@@ -141,7 +141,7 @@ class _NearestPoint:
     k = 128
     info = {"name": "nearest-point stand-in"}
 
-    def predict(self, queries, patches, *, progress=None):
+    def predict(self, queries, patches, *, weights=None, progress=None):
         return np.linalg.norm(patches - queries[:, None, :], axis=2).min(axis=1)
 
 

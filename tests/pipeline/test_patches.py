@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.patches import build_patches, hashed_uniform, resample_columns
+from pipeline.patches import build_patches, build_sets, hashed_uniform, resample_columns
 from pipeline.queries import gather_neighbours
 
 
@@ -94,3 +94,39 @@ def test_hashed_uniform_is_uniform():
     assert u.min() >= 0 and u.max() < 1
     assert abs(u.mean() - 0.5) < 0.01 and abs(u.var() - 1 / 12) < 0.002
     assert abs(np.corrcoef(u[:, 0], u[:, 1])[0, 1]) < 0.06
+
+
+def _as_multiset(rows: np.ndarray) -> np.ndarray:
+    return np.sort(np.ascontiguousarray(rows, dtype=np.float32).view("V12").ravel())
+
+
+def test_sets_expand_to_the_k_slot_patches():
+    """build_sets is build_patches as weighted sets: every row expands (each slot
+    repeated by its weight) to the same multiset of points, for centroid padding,
+    duplication, lists longer than K (with the run's rng and with site keys) and
+    an empty list; weights sum to K and the trailing slots copy slot 0 at weight 0."""
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-0.5, 0.5, (6000, 2)), 0.01 * rng.normal(size=6000)]
+    q = np.c_[rng.uniform(-0.6, 0.6, (400, 2)), rng.uniform(-0.05, 0.05, 400)]
+    q[0] = [5.0, 5.0, 5.0]  # nothing in reach
+    nb = gather_neighbours(cKDTree(pts), q, radius=0.08, k=256)
+    radius = rng.choice([0.01, 0.03, 0.08], len(q))
+    dup = rng.random(len(q)) < 0.5
+    for keys in (None, np.arange(len(q), dtype=np.uint64)):
+        p, c1 = build_patches(pts, nb, radius, k=128, duplicate=dup, site_keys=keys)
+        s, w, c2 = build_sets(pts, nb, radius, k=128, duplicate=dup, site_keys=keys)
+        np.testing.assert_array_equal(c1, c2)
+        assert c1[0] == 0 and (w[0] == 0).all()
+        assert (c1 > 128).any() and (c1[1:] < 20).any()  # every rule is exercised
+        ok = c1 > 0
+        np.testing.assert_array_equal(w[ok].sum(axis=1), 128)
+        for i in np.flatnonzero(ok):
+            np.testing.assert_array_equal(
+                _as_multiset(np.repeat(s[i], w[i].astype(int), axis=0)), _as_multiset(p[i])
+            )
+            tail = np.flatnonzero(w[i] > 0).max() + 1
+            np.testing.assert_array_equal(s[i, tail:], np.broadcast_to(s[i, 0], s[i, tail:].shape))
+    # a centroid-padded patch of c points is c + 1 slots; a duplicated one c
+    short = np.flatnonzero(ok & (c1 < 100))
+    used = (w > 0).sum(axis=1)
+    np.testing.assert_array_equal(used[short], c1[short] + ~dup[short])

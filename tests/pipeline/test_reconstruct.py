@@ -33,7 +33,7 @@ class NearestPoint:
     def __init__(self) -> None:
         self.calls = 0
 
-    def predict(self, queries, patches, *, progress=None):
+    def predict(self, queries, patches, *, weights=None, progress=None):
         self.calls += len(queries)
         d = np.linalg.norm(patches - queries[:, None, :], axis=2).min(axis=1)
         if progress is not None:

@@ -65,7 +65,7 @@ class NoisyPlaneUDF:
     def __init__(self, amplitude: float) -> None:
         self.amplitude = amplitude
 
-    def predict(self, queries, patches, *, progress=None):
+    def predict(self, queries, patches, *, weights=None, progress=None):
         q = np.asarray(queries, dtype=np.float64)
         hashed = np.modf(np.abs(np.sin(q @ [12.9898, 78.233, 37.719]) * 43758.5453))[0]
         return (np.abs(q[:, 2]) + self.amplitude * hashed).astype(np.float32)

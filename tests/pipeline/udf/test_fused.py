@@ -126,3 +126,58 @@ def test_worker_threads_do_not_change_values(patches):
     finally:
         torch.set_num_threads(old)
     np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-7)  # other chunk splits: ulps
+
+
+def _as_sets(p: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """K-slot patches made of few distinct points (each repeated a random number of
+    times, as padding does), and the same patches as weighted sets (distinct points,
+    copies, trailing weight-0 copies of slot 0)."""
+    g = torch.Generator().manual_seed(seed)
+    b = p.shape[0]
+    n = torch.randint(12, 60, (b,), generator=g)
+    s = int(n.max())
+    sets = torch.empty(b, s, 3)
+    weights = torch.zeros(b, s)
+    expanded = torch.empty_like(p)
+    for i in range(b):  # test set-up only
+        pts = p[i, : n[i]]
+        cut = torch.sort(torch.randperm(K - 1, generator=g)[: n[i] - 1] + 1).values
+        copies = torch.diff(torch.cat([torch.tensor([0]), cut, torch.tensor([K])]))
+        expanded[i] = torch.repeat_interleave(pts, copies, dim=0)[torch.randperm(K, generator=g)]
+        sets[i, : n[i]], sets[i, n[i] :] = pts, pts[0]
+        weights[i, : n[i]] = copies.float()
+    return expanded, sets, weights
+
+
+def test_weighted_sets_match_their_expanded_patches(shipped):
+    """A patch given as a weighted set (distinct points and their copies) has the value
+    of the K-slot patch it expands to: in the module's forward, the fused path
+    and the predictor (which sorts rows by size and cuts chunks to them).
+    Synthetic patches near the origin, as the pipeline's unit cube gives them (far
+    from it, fp32 centroids round differently for any two summation orders)."""
+    d = generate(256, seed=13)
+    q, p = torch.from_numpy(d.queries), torch.from_numpy(d.patches)
+    expanded, sets, weights = _as_sets(p, seed=5)
+    with torch.no_grad():
+        qa, pa, sa = normalise_patches(q, expanded)
+        qb, pb, sb = normalise_patches(q, sets, weights=weights)
+        torch.testing.assert_close(sb, sa, rtol=1e-5, atol=0)
+        ref = shipped(qa, pa) * sa
+        torch.testing.assert_close(
+            shipped(qb, pb, weights) * sb, ref, rtol=2e-4, atol=2e-5 * sa.max()
+        )
+        fused = FusedUDF(shipped)(q, sets, weights)
+        torch.testing.assert_close(fused, ref, rtol=2e-4, atol=2e-5 * sa.max())
+    pred = load_predictor(device="cpu", precision="fp32")
+    u_sets = pred.predict(q.numpy(), sets.numpy(), weights=weights.numpy())
+    u_full = pred.predict(q.numpy(), expanded.numpy())
+    np.testing.assert_allclose(u_sets, u_full, rtol=2e-4, atol=2e-5 * float(sa.max()))
+
+
+def test_sorted_nearest_counts_copies():
+    from pipeline.udf.model import sorted_nearest
+
+    dist = torch.tensor([[0.3, 0.1, 0.2, 0.1]])
+    weights = torch.tensor([[2.0, 1.0, 3.0, 0.0]])  # the last slot: a weight-0 copy
+    got = sorted_nearest(dist, 5, weights)
+    torch.testing.assert_close(got, torch.tensor([[0.1, 0.2, 0.2, 0.2, 0.3]]))
