@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline import reconstruct as R  # noqa: E402
 from pipeline.metrics import load_gt, mesh_metrics, normalise_gt, sample_input  # noqa: E402
+from pipeline.udf import ModelConfig, flops_per_query  # noqa: E402
 from tests.paths import MESHES  # noqa: E402
 
 DEFAULT_SHAPES = [
@@ -67,6 +68,8 @@ PEERS = ("poisson", "bpa")
 TARGET_TOTAL_S = 20.0
 TARGET_VS_POISSON = 2.0
 TARGET_NOISY_EVALS = 1.5
+#: fp32 torch matmul throughput of the project's 2-core CPU box (CONTRIBUTING.md)
+FLOOR_FP32_GFLOPS = 100.0
 
 
 class _ZeroUDF:
@@ -131,6 +134,13 @@ def _run_ours(path: Path, gt, cfg, *, patch_only: bool) -> dict:
         "faces": int(rep["counts"]["faces"]),
     }
     row["udf_qps"] = row["evaluated"] / row["udf"] if row["udf"] > 0 else math.nan
+    slots = int(rep["counts"].get("udf_point_slots", 0))
+    if slots and row["evaluated"]:
+        # network FLOPs of the run (weighted-set patches cost their distinct points)
+        # over the udf stage's seconds (inference + fill + blur: a lower bound)
+        row["slots_per_query"] = slots / row["evaluated"]
+        flops = flops_per_query(ModelConfig(), row["slots_per_query"]) * row["evaluated"]
+        row["udf_gflops"] = flops / row["udf"] / 1e9 if row["udf"] > 0 else math.nan
     if not patch_only:
         row.update(_metrics(res.vertices, res.faces, gt))
     return row
@@ -165,6 +175,7 @@ def _f(x, spec: str) -> str:
 
 def _table(runs: list[dict], *, peers: bool, patch_only: bool) -> str:
     head = ["shape", "variant", "n", "patch s", "udf s", "extract s", "total s", "evals", "q/s"]
+    head += ["slots/q", "GFLOP/s"]
     if not patch_only:
         head += ["CD", "F1"]
     if peers:
@@ -182,6 +193,8 @@ def _table(runs: list[dict], *, peers: bool, patch_only: bool) -> str:
             _f(o.get("total"), ".1f"),
             f"{o['evaluated']:,}" if "evaluated" in o else "fail",
             _f(o.get("udf_qps"), ",.0f"),
+            _f(o.get("slots_per_query"), ".1f"),
+            _f(o.get("udf_gflops"), ".1f"),
         ]
         if not patch_only:
             cells += [_f(o.get("cd"), ".3f"), _f(o.get("f1_0.005"), ".3f")]
@@ -217,6 +230,8 @@ def _summary(runs: list[dict], *, peers: bool) -> dict:
     for k in ("patch", "udf", "extract"):
         s[f"median_ours_{k}_s"] = _median([r["ours"].get(k) for r in runs])
     s["median_udf_qps"] = _median([r["ours"].get("udf_qps") for r in runs])
+    s["median_udf_gflops"] = _median([r["ours"].get("udf_gflops") for r in runs])
+    s["median_slots_per_query"] = _median([r["ours"].get("slots_per_query") for r in runs])
     s["median_ours_cd"] = _median([r["ours"].get("cd") for r in runs], failures_count=True)
     s["median_ours_f1"] = _median([r["ours"].get("f1_0.005") for r in runs])
     if peers:
@@ -248,7 +263,9 @@ def _print_summary(s: dict, *, peers: bool) -> None:
         f"median total ours {s['median_ours_s']:.1f} s (patch {s['median_ours_patch_s']:.1f}, "
         f"udf {s['median_ours_udf_s']:.1f}, extract {s['median_ours_extract_s']:.1f}); "
         f"CD {s['median_ours_cd']:.3f}, F1 {s['median_ours_f1']:.3f}; "
-        f"UDF throughput {s['median_udf_qps']:,.0f} queries/s (median); "
+        f"UDF throughput {s['median_udf_qps']:,.0f} queries/s (median), "
+        f"{s['median_udf_gflops']:.1f} GFLOP/s at {s['median_slots_per_query']:.1f} point slots "
+        f"per query (floor of these 2 cores: ~{FLOOR_FP32_GFLOPS:.0f} GFLOP/s fp32 matmul); "
         f"failures {s['ours_failures']}/{s['runs']}"
     )
     if peers:

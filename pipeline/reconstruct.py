@@ -171,6 +171,8 @@ class _Evaluated:
     values: np.ndarray
     patch_seconds: float
     udf_seconds: float
+    #: point slots the network's per-point MLP ran on (its FLOPs follow them)
+    point_slots: int = 0
 
 
 def _evaluate(
@@ -193,7 +195,7 @@ def _evaluate(
     all_sites: list[np.ndarray] = []
     all_values: list[np.ndarray] = []
     patch_time = udf_time = 0.0
-    n_done = 0
+    n_done = n_slots = 0
     it = plan.chunks()
     while True:
         t = time.perf_counter()
@@ -223,6 +225,7 @@ def _evaluate(
             weights=weights,
             progress=lambda f, a=n_done, b=len(sites): prog("udf", frac(a + f * b)),
         )
+        n_slots += int(getattr(predictor, "last_call", {}).get("point_slots", 0))
         all_sites.append(sites)
         all_values.append(np.asarray(pred, dtype=np.float32))
         n_done += len(sites)
@@ -232,7 +235,7 @@ def _evaluate(
     values = np.concatenate(all_values) if all_values else np.zeros(0, np.float32)
     if len(sites) == 0:
         raise ReconstructionError(f"{pc.source}: no query could be evaluated")
-    return _Evaluated(sites, values, patch_time, udf_time)
+    return _Evaluated(sites, values, patch_time, udf_time, n_slots)
 
 
 def _evaluate_near_zero(
@@ -260,6 +263,7 @@ def _evaluate_near_zero(
         np.concatenate([ev.values, second.values]),
         ev.patch_seconds + second.patch_seconds,
         ev.udf_seconds + second.udf_seconds,
+        ev.point_slots + second.point_slots,
     )
     return both, int(len(second.sites))
 
@@ -276,6 +280,7 @@ class _GridRun:
     n_filled: int
     timings: dict[str, float]
     check: SelfCheck
+    n_point_slots: int = 0
 
     def summary(self, unit: UnitCube) -> dict[str, Any]:
         return {
@@ -369,7 +374,7 @@ def _mesh_on_grid(
         check = dataclasses.replace(check, status="degraded", reasons=(*check.reasons, reason))
     extract_time = time.perf_counter() - t
     timings = {"patch": plan_time + ev.patch_seconds, "udf": udf_time, "extract": extract_time}
-    return _GridRun(cfg, grid, plan, ext, len(ev.sites), n_filled, timings, check)
+    return _GridRun(cfg, grid, plan, ext, len(ev.sites), n_filled, timings, check, ev.point_slots)
 
 
 def _choose_grid(cfg: ReconstructConfig, data: DataScale) -> tuple[ReconstructConfig, dict]:
@@ -443,7 +448,7 @@ def _reconstruct_tiled(
     for r in reports:
         for k, v in (r.get("timings") or {}).items():
             summed[k] = summed.get(k, 0.0) + float(v)
-        for k in ("queries_evaluated", "queries_filled"):
+        for k in ("queries_evaluated", "queries_filled", "udf_point_slots"):
             counted[k] = counted.get(k, 0) + int((r.get("counts") or {}).get(k, 0))
     t = tiled["timings"]
     out_timings = {
@@ -489,6 +494,7 @@ def _reconstruct_tiled(
                 counted.get("queries_filled", 0),
                 len(vertices),
                 len(faces),
+                n_point_slots=counted.get("udf_point_slots", 0),
             ),
             "tiles": int(tiled["counts"]["tiles"]),
         },
@@ -661,6 +667,7 @@ def reconstruct(
         n_outliers=norm.n_outliers,
         n_evaluated=run.n_evaluated,
         n_filled=run.n_filled,
+        n_point_slots=run.n_point_slots,
         n_vertices=len(vertices),
         n_faces=len(faces),
         model=getattr(predictor, "info", {}),

@@ -20,9 +20,19 @@ __all__ = ["build_report", "counts"]
 
 
 def counts(
-    pc: PointCloud, n_outliers: int, n_evaluated: int, n_filled: int, n_vertices: int, n_faces: int
+    pc: PointCloud,
+    n_outliers: int,
+    n_evaluated: int,
+    n_filled: int,
+    n_vertices: int,
+    n_faces: int,
+    *,
+    n_point_slots: int = 0,
 ) -> dict[str, int]:
-    """The report's ``counts``: the same keys for one grid and for automatic tiles."""
+    """The report's ``counts``: the same keys for one grid and for automatic tiles.
+    ``udf_point_slots``: the point slots the network's per-point MLP ran on (a
+    weighted-set patch costs its distinct points; the UDF stage's FLOPs are
+    ``pipeline.udf.flops_per_query(config, slots / queries)`` per query)."""
     return {
         "points_read": int(pc.n_read),
         "points_dropped_nonfinite": int(pc.n_nonfinite),
@@ -30,6 +40,7 @@ def counts(
         "points_dropped_outliers": int(n_outliers),
         "queries_evaluated": int(n_evaluated),
         "queries_filled": int(n_filled),
+        "udf_point_slots": int(n_point_slots),
         "vertices": int(n_vertices),
         "faces": int(n_faces),
     }
@@ -50,6 +61,7 @@ def build_report(
     n_vertices: int,
     n_faces: int,
     model: dict[str, Any],
+    n_point_slots: int = 0,
     extract: Any,
     check: SelfCheck,
     grid_choice: dict[str, Any],
@@ -66,7 +78,9 @@ def build_report(
         "source": pc.source,
         "format": pc.format,
         "timings": {k: round(float(v), 4) for k, v in timings.items()},
-        "counts": counts(pc, n_outliers, n_evaluated, n_filled, n_vertices, n_faces),
+        "counts": counts(
+            pc, n_outliers, n_evaluated, n_filled, n_vertices, n_faces, n_point_slots=n_point_slots
+        ),
         "options": config.to_flat(),
         "model": jsonable(model),
         "stages": jsonable(

@@ -71,6 +71,7 @@ class UDFPredictor:
         self._executor: ThreadPoolExecutor | None = None
         self._executor_size = 0
         self._executor_pid = 0
+        self.last_call: dict[str, int] = {"queries": 0, "point_slots": 0}
         self._fast = (
             FusedUDF(
                 self.model,
@@ -133,9 +134,10 @@ class UDFPredictor:
         out: np.ndarray,
         start: int,
         stop: int,
-    ) -> None:
+    ) -> int:
         """Values of rows [start, stop) into ``out`` (inference and autocast are
-        thread-local: entered here, in whichever thread runs the chunk)."""
+        thread-local: entered here, in whichever thread runs the chunk); returns
+        the point slots the per-point MLP ran on."""
         autocast = torch.autocast(
             self.device.type,
             dtype=torch.bfloat16,
@@ -151,11 +153,12 @@ class UDFPredictor:
                 wt = torch.from_numpy(np.ascontiguousarray(wc[:, :used])).to(self.device)
                 pt = pt[:, :used]
             if self._fast is not None:
-                u = self._fast(qt, pt, wt)
+                u, slots = self._fast.evaluate(qt, pt, wt)
             else:
                 qn, pn, scale = normalise_patches(qt, pt, weights=wt)
-                u = self.model(qn, pn, wt) * scale
+                u, slots = self.model(qn, pn, wt) * scale, pt.shape[0] * pt.shape[1]
             out[start:stop] = u.float().cpu().numpy()
+        return slots
 
     def predict(
         self,
@@ -189,8 +192,8 @@ class UDFPredictor:
         p = np.asarray(patches, dtype=np.float32)
         if q.ndim != 2 or q.shape[1] != 3:
             raise ValueError(f"queries must be (m, 3), got {q.shape}")
-        slots = p.shape[1] if p.ndim == 3 else -1
-        ok = slots == self.k if weights is None else 1 <= slots <= self.k
+        width = p.shape[1] if p.ndim == 3 else -1
+        ok = width == self.k if weights is None else 1 <= width <= self.k
         if p.ndim != 3 or p.shape[2] != 3 or not ok or p.shape[0] != q.shape[0]:
             want = f"(m, {self.k}, 3)" if weights is None else f"(m, s <= {self.k}, 3)"
             raise ValueError(f"patches must be {want} with m = {q.shape[0]}, got {p.shape}")
@@ -209,6 +212,7 @@ class UDFPredictor:
         out = np.empty(m, dtype=np.float32)
         chunk = self.chunk or self._auto_chunk()
         workers = self._workers()
+        slots = 0
         if workers > 1:  # one chunk per worker thread, each on one torch thread
             pool = self._pool(workers)
             step = chunk * workers
@@ -218,17 +222,20 @@ class UDFPredictor:
                 ends = [(a, min(a + size, stop)) for a in range(start, stop, size)]
                 futures = [pool.submit(self._run, q, p, w, out, a, b) for a, b in ends]
                 for f, (_, b) in zip(futures, ends, strict=True):
-                    f.result()
+                    slots += f.result()
                     if progress is not None:
                         progress(b / m)
         else:
             for start in range(0, m, chunk):
                 stop = min(start + chunk, m)
-                self._run(q, p, w, out, start, stop)
+                slots += self._run(q, p, w, out, start, stop)
                 if progress is not None:
                     progress(stop / m)
         if m == 0 and progress is not None:
             progress(1.0)
+        # what the last call cost: read by the pipeline's report (the FLOPs of a
+        # weighted set follow its slots, pipeline.udf.flops_per_query)
+        self.last_call = {"queries": m, "point_slots": slots}
         if order is not None:
             unsorted = np.empty_like(out)
             unsorted[order] = out

@@ -267,13 +267,15 @@ def count_params(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
-def flops_per_query(config: ModelConfig) -> int:
+def flops_per_query(config: ModelConfig, slots: float | None = None) -> int:
     """Multiply-adds x 2 of one forward pass (linear layers and attention; activations ignored).
 
     Counted from the layer shapes of :class:`LocalUDFNet`, so it stays right when
-    the config changes.
+    the config changes. ``slots``: point slots the per-point part runs on (a
+    weighted set's, on average; default K, the K-slot patch).
     """
     w, k, ns, hd = config.width, config.k, config.n_sorted, config.head
+    k = k if slots is None else slots
     ng = N_GEO if config.geo_features else 0
     per_point = 7 * w + w * w + w * w + 2 * w  # three layers + score and weighted sum
     if ng:
@@ -289,7 +291,7 @@ def flops_per_query(config: ModelConfig) -> int:
         + hd // 2
         + (ng if config.geo_skip else 0)
     )
-    return 2 * (k * per_point + per_patch)
+    return int(round(2 * (k * per_point + per_patch)))
 
 
 class FusedUDF:
@@ -357,7 +359,13 @@ class FusedUDF:
             self.threshold = float(model.out.threshold)
 
     def __call__(self, queries: Tensor, patches: Tensor, weights: Tensor | None = None) -> Tensor:
-        """UDF in world units.
+        """UDF in world units (:meth:`evaluate` without the slot count)."""
+        return self.evaluate(queries, patches, weights)[0]
+
+    def evaluate(
+        self, queries: Tensor, patches: Tensor, weights: Tensor | None = None
+    ) -> tuple[Tensor, int]:
+        """UDF in world units, and the point slots the per-point MLP ran on.
 
         Parameters
         ----------
@@ -372,7 +380,9 @@ class FusedUDF:
 
         Returns
         -------
-        (b,) float32
+        udf : (b,) float32
+        slots : int
+            b x K for K-slot patches; for weighted sets the blocks' widths x rows.
         """
         b, k, _ = patches.shape
         qn, pn, scale = normalise_patches(queries, patches, weights=weights)
@@ -383,6 +393,7 @@ class FusedUDF:
         geo = geometric_features(qn, pn, weights=weights) if self.model.n_geo else qn[:, :0]
         tok = torch.empty(b, 3 * self.w1.shape[0], dtype=torch.float32, device=queries.device)
         pooled, g_out, t_out = tok.chunk(3, dim=1)
+        slots = b * k
         if weights is None:
             flat = x.view(b * k, 7)
             for s0 in range(0, b, self.block):
@@ -392,13 +403,13 @@ class FusedUDF:
                     pooled[s0:s1], g_out[s0:s1], t_out[s0:s1],
                 )  # fmt: skip
         else:
-            self._sets(x, weights, qn, geo, pooled, g_out, t_out)
+            slots = self._sets(x, weights, qn, geo, pooled, g_out, t_out)
         z = torch.relu_(torch.addmm(self.h1b, torch.cat([tok, near, geo], dim=1), self.h1w))
         z = torch.relu_(torch.addmm(self.h2b, z, self.h2w))
         z = torch.addmm(self.h3b, z, self.h3w)
         if self.skw is not None:
             z = torch.addmm(z, geo, self.skw).add_(self.skb)
-        return torch.nn.functional.softplus(z[:, 0], self.beta, self.threshold) * scale
+        return torch.nn.functional.softplus(z[:, 0], self.beta, self.threshold) * scale, slots
 
     def _sets(
         self,
@@ -409,7 +420,7 @@ class FusedUDF:
         pooled: Tensor,
         g_out: Tensor,
         t_out: Tensor,
-    ) -> None:
+    ) -> int:
         """The per-point part of weighted sets: rows grouped by used slots (rounded up
         to 8), each block of about ``block`` x K point rows cut to that width."""
         b, s, _ = x.shape
@@ -430,6 +441,7 @@ class FusedUDF:
                 self._block(x[idx, :wd].reshape(-1, 7), logw[idx, :wd], qn[idx], geo[idx], *out)
                 pooled[idx], g_out[idx], t_out[idx] = out
             start += n
+        return int((widths * counts).sum())
 
     def _block(
         self,
