@@ -86,6 +86,17 @@ class SigmaRule(StrEnum):
         return self is SigmaRule.DENOISED
 
 
+class NoisyPadding(StrEnum):
+    """How a short patch is padded on noisy data (``pipeline.scale.is_noisy``):
+    the paper's rule (duplicate where sigma > its p60, else the centroid), the
+    centroid everywhere (the baseline's rule), or duplicate only where the
+    denoised sigma passes the refinement threshold (a real crease, not noise)."""
+
+    PAPER = "paper"
+    CENTROID = "centroid"
+    DENOISED = "denoised"
+
+
 class OutlierMode(StrEnum):
     """``auto`` drops stray points (:mod:`pipeline.outliers`); ``off`` keeps all."""
 
@@ -188,6 +199,10 @@ class SamplingConfig:
         "fine sites whose value is below this many voxels (the field the extractor moves "
         "through; 0: off, the paper's fill only)",
     )
+    refine_near_always: bool = _opt(
+        False,
+        "run the near-zero pass (refine_near) on every cloud, not only on noisy ones",
+    )
     scale_k: int = _opt(
         16,
         "patch radius at least scale_c x the distance to the k-th nearest point, so thin parts "
@@ -224,6 +239,8 @@ class SamplingConfig:
         if isinstance(rn, bool) or not isinstance(rn, int | float) or not 0 <= rn < math.inf:
             _fail("refine_near", rn, "a finite number >= 0 (0: off)")
         object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
+        if not isinstance(self.refine_near_always, bool):
+            _fail("refine_near_always", self.refine_near_always, "true or false")
         if isinstance(self.scale_k, bool) or not isinstance(self.scale_k, int) or self.scale_k < 0:
             _fail("scale_k", self.scale_k, "an integer >= 0 (0: off)")
         for name in ("scale_c", "scale_cap", "tile_scale_cap"):
@@ -268,12 +285,12 @@ class RadiusConfig:
         "r0 s(sigma): there sigma ranks the noise, and s_min patches hold more noise than the "
         "network was trained on; false: the paper's s(sigma) always",
     )
-    centroid_pad_when_noisy: bool = _opt(
-        False,
-        "on noisy data (noise >= 0.2 voxel) every short patch is padded with its centroid "
-        "(the baseline's rule) instead of duplicating its points where sigma > p60: there "
-        "sigma ranks the noise, so the paper's rule picks the padding at random; false: the "
-        "paper's rule always",
+    noisy_padding: NoisyPadding = _opt(
+        NoisyPadding.PAPER,
+        "padding of short patches on noisy data (noise >= 0.2 voxel): 'paper' (duplicate the "
+        "points where sigma > p60, else the centroid), 'centroid' (everywhere, the "
+        "baseline's rule: there sigma ranks the noise, so the paper's rule picks at random), "
+        "'denoised' (duplicate where the denoised sigma is above refine_threshold)",
     )
     robust_sigma: bool = _opt(
         False,
@@ -288,9 +305,11 @@ class RadiusConfig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 _fail(name, v, "a finite number")
         object.__setattr__(self, "sigma_rule", _enum(SigmaRule, "sigma_rule", self.sigma_rule))
-        for name in ("uniform_when_noisy", "centroid_pad_when_noisy"):
-            if not isinstance(getattr(self, name), bool):
-                _fail(name, getattr(self, name), "true or false")
+        if not isinstance(self.uniform_when_noisy, bool):
+            _fail("uniform_when_noisy", self.uniform_when_noisy, "true or false")
+        object.__setattr__(
+            self, "noisy_padding", _enum(NoisyPadding, "noisy_padding", self.noisy_padding)
+        )
         if not 0 <= self.noise_ratio <= 1:
             _fail("noise_ratio", self.noise_ratio, "in [0, 1]")
         if not self.r0 > 0:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .config import Mode, ReconstructConfig
+from .config import Mode, NoisyPadding, ReconstructConfig
 from .curvature import neighbourhood_variation
 from .errors import ReconstructionError
 from .normalise import UnitCube
@@ -206,10 +206,8 @@ def _adaptive(
     # below the radius that still averages the data's noise (issue 14)
     floor = _noise_floor(cfg, noise)
     radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
-    duplicate = sigma > sched.p60
-    if noisy and cfg.radius.centroid_pad_when_noisy:
-        duplicate[:] = False
     thr = cfg.sampling.refine_threshold
+    duplicate = _duplicate(sigma, sigma_refine, sched, cfg, noisy)
     parents = np.flatnonzero(sigma_refine > (np.inf if thr is None else thr))
     children, owner = refinement_sites(grid, coarse[parents], priority=sigma_refine[parents])
     prow = parents[owner]  # coarse row of each child's parent
@@ -254,13 +252,33 @@ def _adaptive(
         "sigma_noise_taken_off": dict(
             zip(("radius", "refine"), _sigma_noises(cfg, noise), strict=True)
         ),
-        "centroid_padding": bool(noisy and cfg.radius.centroid_pad_when_noisy),
+        "padding": cfg.radius.noisy_padding.value if noisy else NoisyPadding.PAPER.value,
+        "duplicated_queries": int(duplicate.sum()),
         "noise_floor": floor,
         "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),
     }
     return QueryPlan(
         chunks, stages, seconds, total=n_coarse + len(children), site_radius=site_radius
     )
+
+
+def _duplicate(
+    sigma: np.ndarray,
+    sigma_refine: np.ndarray,
+    sched: RadiusSchedule,
+    cfg: ReconstructConfig,
+    noisy: bool,
+) -> np.ndarray:
+    """Which coarse queries pad by duplicating their points (the rest: the centroid).
+    The paper's rule is sigma > p60; on noisy data ``radius.noisy_padding`` may
+    replace it, since there sigma ranks the noise."""
+    rule = cfg.radius.noisy_padding if noisy else NoisyPadding.PAPER
+    if rule is NoisyPadding.CENTROID:
+        return np.zeros(len(sigma), dtype=bool)
+    if rule is NoisyPadding.DENOISED:
+        thr = cfg.sampling.refine_threshold
+        return sigma_refine > (np.inf if thr is None else thr)
+    return sigma > sched.p60
 
 
 def _coarse_cell(sites: np.ndarray, m: int) -> np.ndarray:

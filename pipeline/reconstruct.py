@@ -317,7 +317,8 @@ def _mesh_on_grid(
     # only on noisy data (pipeline.scale.is_noisy): on clean data the kink fill is
     # near-exact by the zero set and the pass bought nothing (fandisk clean CD x100
     # 0.239 -> 0.238 for 2.4x the evaluations; a tiled clean t-shirt 3.7x)
-    if cfg.mode is Mode.ADAPTIVE and cfg.sampling.refine_near > 0 and is_noisy(data.noise, grid.h):
+    near_pass = cfg.sampling.refine_near_always or is_noisy(data.noise, grid.h)
+    if cfg.mode is Mode.ADAPTIVE and cfg.sampling.refine_near > 0 and near_pass:
         ev, n_near = _evaluate_near_zero(
             udf,
             ev,

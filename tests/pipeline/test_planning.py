@@ -39,3 +39,39 @@ def test_radius_never_below_the_noise_floor(mode):
     assert r_on.min() >= floor - 1e-12
     assert (r_off < floor).any()  # the floor changed something
     np.testing.assert_array_equal(r_on, np.maximum(r_off, floor))
+
+
+def _coarse_duplicates(cfg: ReconstructConfig, pts: np.ndarray, noise: float) -> np.ndarray:
+    grid = Grid.for_resolution(cfg.resolution)
+    plan = plan_queries(pts, cKDTree(pts), grid, cfg, noise=noise)
+    n = plan.stages["coarse_queries"]
+    dup = np.concatenate([c[3] for c in plan.chunks()])[:n]
+    assert plan.stages["duplicated_queries"] == int(dup.sum())
+    return dup
+
+
+def test_noisy_padding_rules():
+    """On noisy data the padding rule is selectable: the paper's (duplicate where
+    sigma > p60, ~40 % of the coarse queries), the centroid everywhere, or duplicate
+    where the denoised sigma passes the refinement threshold (a few, on this gently
+    curved sheet); on clean data every rule is the paper's."""
+    pts = _noisy_sheet()
+    base = dict(mode="adaptive", resolution=96, outliers="off")
+    noise = 0.004  # >= 0.2 voxel at 96: noisy
+    paper = _coarse_duplicates(ReconstructConfig.from_flat(**base), pts, noise)
+    assert 0.3 < paper.mean() < 0.5
+    centroid = _coarse_duplicates(
+        ReconstructConfig.from_flat(**base, noisy_padding="centroid"), pts, noise
+    )
+    assert not centroid.any()
+    denoised = _coarse_duplicates(
+        ReconstructConfig.from_flat(**base, noisy_padding="denoised"), pts, noise
+    )
+    assert denoised.mean() < 0.1
+    clean = _coarse_duplicates(
+        ReconstructConfig.from_flat(**base, noisy_padding="centroid"), pts, noise=0.0
+    )
+    np.testing.assert_array_equal(
+        clean, _coarse_duplicates(ReconstructConfig.from_flat(**base), pts, noise=0.0)
+    )
+    assert clean.any()

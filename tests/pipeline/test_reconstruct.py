@@ -174,6 +174,12 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
         PointCloud.from_array(clean), R.ReconstructConfig.from_flat(**base, refine_near=1.5)
     )
     assert a.report["counts"] == b.report["counts"]
+    # unless asked for on every cloud
+    c = R.reconstruct(
+        PointCloud.from_array(clean),
+        R.ReconstructConfig.from_flat(**base, refine_near=1.5, refine_near_always=True),
+    )
+    assert c.report["counts"]["queries_evaluated"] > 1.2 * a.report["counts"]["queries_evaluated"]
 
 
 def test_output_in_input_frame_with_offset(standins):
