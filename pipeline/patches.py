@@ -30,7 +30,15 @@ import numpy as np
 
 from .queries import Neighbours
 
-__all__ = ["build_patches", "build_sets", "hashed_uniform", "lattice_keys", "resample_columns"]
+__all__ = [
+    "build_patches",
+    "build_sets",
+    "hashed_uniform",
+    "lattice_keys",
+    "patch_counts",
+    "resample_columns",
+    "size_groups",
+]
 
 _MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -129,6 +137,24 @@ def _selection(
     avail = np.isfinite(neighbours.dist).sum(axis=1)
     counts = np.maximum(neighbours.count_within(r), np.minimum(avail, min_points))
     return counts, dup, np.flatnonzero(counts > 0)
+
+
+def patch_counts(
+    neighbours: Neighbours, radius: np.ndarray | float, min_points: int = 6
+) -> np.ndarray:
+    """(m,) int64 points in each query's patch before resampling (the ``counts`` of
+    :func:`build_patches` and :func:`build_sets`)."""
+    return _selection(neighbours, radius, False, min_points)[0]
+
+
+def size_groups(counts: np.ndarray, k: int, bounds: tuple[int, ...] = (32, 64)) -> list[np.ndarray]:
+    """Rows of queries grouped by the slots their weighted set needs (at most each of
+    ``bounds``, then the rest): :func:`build_sets` of a group is as wide as its
+    widest row, so one patch of 200 points no longer widens the whole chunk to K."""
+    need = np.minimum(np.asarray(counts) + 1, k)
+    edges = [b for b in bounds if b < k]
+    g = np.searchsorted(np.asarray(edges), need, side="left")
+    return [rows for i in range(len(edges) + 1) if len(rows := np.flatnonzero(g == i))]
 
 
 def _centroids(pts: np.ndarray, index: np.ndarray, c: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -39,7 +39,7 @@ from .jsonutil import jsonable
 from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
 from .outliers import find_outliers
-from .patches import build_sets
+from .patches import build_sets, patch_counts, size_groups
 from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
@@ -204,33 +204,41 @@ def _evaluate(
             patch_time += time.perf_counter() - t
             break
         sites, nb, radius, duplicate = item
-        patches, weights, counts = build_sets(
-            norm.points,
-            nb,
-            radius,
-            k=k,
-            duplicate=duplicate,
-            min_points=cfg.sampling.min_neighbours + 1,
-            site_keys=site_keys(grid, norm.unit, pc.offset, sites, cfg.sampling.seed),
-        )
-        ok = counts > 0
-        if not ok.all():  # sites with no point in reach are left to the fill
-            sites, patches, weights = sites[ok], patches[ok], weights[ok]
-        queries = grid.xyz(sites).astype(np.float32)
+        radius = np.broadcast_to(np.asarray(radius, dtype=np.float32), (len(sites),))
+        duplicate = np.broadcast_to(np.asarray(duplicate, dtype=bool), (len(sites),))
+        min_points = cfg.sampling.min_neighbours + 1
+        keys = site_keys(grid, norm.unit, pc.offset, sites, cfg.sampling.seed)
+        counts = patch_counts(nb, radius, min_points)
+        valid = np.flatnonzero(counts > 0)  # sites with no point in reach: left to the fill
+        # patches grouped by size: each group's sets are as wide as its widest
+        for rows in (valid[g] for g in size_groups(counts[valid], k)):
+            patches, weights, _ = build_sets(
+                norm.points,
+                nb.take(rows),
+                radius[rows],
+                k=k,
+                duplicate=duplicate[rows],
+                min_points=min_points,
+                site_keys=keys[rows],
+            )
+            group = sites[rows]
+            queries = grid.xyz(group).astype(np.float32)
+            patch_time += time.perf_counter() - t
+            t = time.perf_counter()
+            pred = predictor.predict(
+                queries,
+                patches,
+                weights=weights,
+                progress=lambda f, a=n_done, b=len(group): prog("udf", frac(a + f * b)),
+            )
+            n_slots += int(getattr(predictor, "last_call", {}).get("point_slots", 0))
+            all_sites.append(group)
+            all_values.append(np.asarray(pred, dtype=np.float32))
+            n_done += len(group)
+            udf_time += time.perf_counter() - t
+            prog("udf", frac(n_done))
+            t = time.perf_counter()
         patch_time += time.perf_counter() - t
-        t = time.perf_counter()
-        pred = predictor.predict(
-            queries,
-            patches,
-            weights=weights,
-            progress=lambda f, a=n_done, b=len(sites): prog("udf", frac(a + f * b)),
-        )
-        n_slots += int(getattr(predictor, "last_call", {}).get("point_slots", 0))
-        all_sites.append(sites)
-        all_values.append(np.asarray(pred, dtype=np.float32))
-        n_done += len(sites)
-        udf_time += time.perf_counter() - t
-        prog("udf", frac(n_done))
     sites = np.concatenate(all_sites) if all_sites else np.zeros(0, np.int64)
     values = np.concatenate(all_values) if all_values else np.zeros(0, np.float32)
     if len(sites) == 0:

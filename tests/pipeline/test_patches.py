@@ -3,7 +3,13 @@
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.patches import build_patches, build_sets, hashed_uniform, resample_columns
+from pipeline.patches import (
+    build_patches,
+    build_sets,
+    hashed_uniform,
+    resample_columns,
+    size_groups,
+)
 from pipeline.queries import gather_neighbours
 
 
@@ -130,3 +136,10 @@ def test_sets_expand_to_the_k_slot_patches():
     short = np.flatnonzero(ok & (c1 < 100))
     used = (w > 0).sum(axis=1)
     np.testing.assert_array_equal(used[short], c1[short] + ~dup[short])
+
+
+def test_size_groups_partition_rows_by_set_width():
+    counts = np.array([5, 31, 32, 63, 64, 200, 1])
+    groups = size_groups(counts, 128)
+    assert [g.tolist() for g in groups] == [[0, 1, 6], [2, 3], [4, 5]]
+    assert [g.tolist() for g in size_groups(counts, 16)] == [list(range(7))]
