@@ -195,13 +195,14 @@ class SamplingConfig:
     )
     refine_near: float = _opt(
         1.5,
-        "adaptive, on noisy data (noise >= 0.2 voxel): after the fill, evaluate the filled "
-        "fine sites whose value is below this many voxels (the field the extractor moves "
-        "through; 0: off, the paper's fill only)",
+        "adaptive, on noisy data (noise >= 0.2 voxel) and data as sparse as its grid "
+        "(spacing >= 1.9 voxels): after the fill, evaluate the filled fine sites whose "
+        "value is below this many voxels (the field the extractor moves through; 0: off, "
+        "the paper's fill only)",
     )
     refine_near_always: bool = _opt(
         False,
-        "run the near-zero pass (refine_near) on every cloud, not only on noisy ones",
+        "run the near-zero pass (refine_near) on every cloud, not only on noisy or sparse ones",
     )
     scale_k: int = _opt(
         16,

@@ -44,7 +44,7 @@ from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
 from .report import counts as report_counts
-from .scale import DataScale, estimate_scale, is_noisy
+from .scale import DataScale, estimate_scale, is_noisy, is_sparse
 from .selfcheck import SelfCheck, check_tolerance, self_check
 from .smooth import smooth_field, smoothing_sigma
 from .snap import snap_to_points
@@ -322,10 +322,17 @@ def _mesh_on_grid(
     if cfg.mode is Mode.ADAPTIVE:
         n_filled = fill_grid(udf, known, rule=cfg.fill.fill.value, spacing=grid.h)
     fill_time = time.perf_counter() - t
-    # only on noisy data (pipeline.scale.is_noisy): on clean data the kink fill is
-    # near-exact by the zero set and the pass bought nothing (fandisk clean CD x100
-    # 0.239 -> 0.238 for 2.4x the evaluations; a tiled clean t-shirt 3.7x)
-    near_pass = cfg.sampling.refine_near_always or is_noisy(data.noise, grid.h)
+    # on noisy data, and on data as sparse as its grid (pipeline.scale.is_noisy,
+    # is_sparse): there the fill spans a point spacing or the noise of the coarse
+    # values (EVAL sparse chair CD x100 0.326 -> 0.258, spot 0.251 -> 0.245; clean
+    # oded, whose spacing sets its grid, 0.369 -> 0.355). On a dense clean cloud
+    # capped at 256 the kink fill is near-exact by the zero set and the pass bought
+    # nothing (chair 0.207 -> 0.207 for 1.8x the evaluations, truck 0.295 -> 0.294)
+    near_pass = (
+        cfg.sampling.refine_near_always
+        or is_noisy(data.noise, grid.h)
+        or is_sparse(data.spacing, grid.h)
+    )
     if cfg.mode is Mode.ADAPTIVE and cfg.sampling.refine_near > 0 and near_pass:
         ev, n_near = _evaluate_near_zero(
             udf,

@@ -28,6 +28,7 @@ __all__ = [
     "SPACING_K",
     "estimate_scale",
     "is_noisy",
+    "is_sparse",
     "point_spacing",
 ]
 
@@ -58,6 +59,20 @@ NOISY_FRACTION = 0.2
 def is_noisy(noise: float, voxel: float) -> bool:
     """Whether data of this noise is noisy on a grid of this voxel (same units)."""
     return noise >= NOISY_FRACTION * voxel
+
+
+#: Data whose spacing is at least this many voxels is sparse for its grid: the grid
+#: is as fine as the points allow (the auto grid's voxel is spacing / SPACING_RATIO,
+#: so every 10k-point EVAL ``sparse`` cloud, and a 50k one whose spacing, not the
+#: 256 cap, set the grid), and the coarse lattice (2 voxels) is as coarse as the
+#: points: a fill between coarse sites then spans a point spacing. Just under
+#: SPACING_RATIO, so the auto grid's rounding to an even resolution still counts.
+SPARSE_SPACING = 0.95 * SPACING_RATIO
+
+
+def is_sparse(spacing: float, voxel: float) -> bool:
+    """Whether data of this spacing is sparse on a grid of this voxel (same units)."""
+    return spacing >= SPARSE_SPACING * voxel
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from scipy.spatial import Delaunay
 import pipeline.reconstruct as R
 from pipeline.io import PointCloud, PointCloudError
 from pipeline.metrics import mesh_metrics, sample_surface
-from pipeline.scale import NOISY_FRACTION
+from pipeline.scale import NOISY_FRACTION, SPARSE_SPACING
 
 RES = 64  # test resolution: r0 = 0.072, h = 0.019 (unit cube)
 
@@ -174,7 +174,16 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
         PointCloud.from_array(clean), R.ReconstructConfig.from_flat(**base, refine_near=1.5)
     )
     assert a.report["counts"] == b.report["counts"]
-    # unless asked for on every cloud
+    # on a cloud as sparse as its grid it runs (pipeline.scale.is_sparse)
+    _, few = sphere(500)
+    cfg_few = dict(base, refine_near=1.5)
+    sp = R.reconstruct(PointCloud.from_array(few), R.ReconstructConfig.from_flat(**cfg_few))
+    sp0 = R.reconstruct(
+        PointCloud.from_array(few), R.ReconstructConfig.from_flat(**dict(cfg_few, refine_near=0))
+    )
+    assert sp.report["grid"]["spacing"] >= SPARSE_SPACING * h
+    assert sp.report["counts"]["queries_evaluated"] > sp0.report["counts"]["queries_evaluated"]
+    # and where asked for on every cloud
     c = R.reconstruct(
         PointCloud.from_array(clean),
         R.ReconstructConfig.from_flat(**base, refine_near=1.5, refine_near_always=True),
