@@ -95,6 +95,9 @@ class NoisyPadding(StrEnum):
     PAPER = "paper"
     CENTROID = "centroid"
     DENOISED = "denoised"
+    #: the centroid where the outlier step found strays (more may remain, and a
+    #: duplicated patch multiplies them), else the paper's rule
+    STRAYS = "strays"
 
 
 class OutlierMode(StrEnum):
@@ -291,7 +294,8 @@ class RadiusConfig:
         "padding of short patches on noisy data (noise >= 0.2 voxel): 'paper' (duplicate the "
         "points where sigma > p60, else the centroid), 'centroid' (everywhere, the "
         "baseline's rule: there sigma ranks the noise, so the paper's rule picks at random), "
-        "'denoised' (duplicate where the denoised sigma is above refine_threshold)",
+        "'denoised' (duplicate where the denoised sigma is above refine_threshold), 'strays' "
+        "(the centroid where the outlier step dropped points, else the paper's rule)",
     )
     robust_sigma: bool = _opt(
         False,

@@ -52,6 +52,7 @@ __all__ = [
     "QueryPlan",
     "coarse_sigma",
     "near_zero_plan",
+    "padding_rule",
     "plan_queries",
     "site_keys",
 ]
@@ -192,7 +193,12 @@ def _noise_floor(cfg: ReconstructConfig, noise: float) -> float:
 
 
 def _adaptive(
-    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
+    pts: np.ndarray,
+    tree: cKDTree,
+    grid: Grid,
+    cfg: ReconstructConfig,
+    noise: float,
+    strays: bool = False,
 ) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
     coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
@@ -207,7 +213,8 @@ def _adaptive(
     floor = _noise_floor(cfg, noise)
     radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
     thr = cfg.sampling.refine_threshold
-    duplicate = _duplicate(sigma, sigma_refine, sched, cfg, noisy)
+    padding = padding_rule(cfg, noisy, strays)
+    duplicate = _duplicate(sigma, sigma_refine, sched, cfg, padding)
     parents = np.flatnonzero(sigma_refine > (np.inf if thr is None else thr))
     children, owner = refinement_sites(grid, coarse[parents], priority=sigma_refine[parents])
     prow = parents[owner]  # coarse row of each child's parent
@@ -252,7 +259,7 @@ def _adaptive(
         "sigma_noise_taken_off": dict(
             zip(("radius", "refine"), _sigma_noises(cfg, noise), strict=True)
         ),
-        "padding": cfg.radius.noisy_padding.value if noisy else NoisyPadding.PAPER.value,
+        "padding": padding.value,
         "duplicated_queries": int(duplicate.sum()),
         "noise_floor": floor,
         "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),
@@ -262,17 +269,26 @@ def _adaptive(
     )
 
 
+def padding_rule(cfg: ReconstructConfig, noisy: bool, strays: bool) -> NoisyPadding:
+    """The padding rule in force: ``radius.noisy_padding`` on noisy data (with
+    ``strays``, whether the outlier step dropped points, deciding 'strays'), else
+    the paper's."""
+    rule = cfg.radius.noisy_padding if noisy else NoisyPadding.PAPER
+    if rule is NoisyPadding.STRAYS:
+        return NoisyPadding.CENTROID if strays else NoisyPadding.PAPER
+    return rule
+
+
 def _duplicate(
     sigma: np.ndarray,
     sigma_refine: np.ndarray,
     sched: RadiusSchedule,
     cfg: ReconstructConfig,
-    noisy: bool,
+    rule: NoisyPadding,
 ) -> np.ndarray:
     """Which coarse queries pad by duplicating their points (the rest: the centroid).
     The paper's rule is sigma > p60; on noisy data ``radius.noisy_padding`` may
-    replace it, since there sigma ranks the noise."""
-    rule = cfg.radius.noisy_padding if noisy else NoisyPadding.PAPER
+    replace it (:func:`padding_rule`), since there sigma ranks the noise."""
     if rule is NoisyPadding.CENTROID:
         return np.zeros(len(sigma), dtype=bool)
     if rule is NoisyPadding.DENOISED:
@@ -315,7 +331,12 @@ def near_zero_plan(
 
 
 def _baseline(
-    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
+    pts: np.ndarray,
+    tree: cKDTree,
+    grid: Grid,
+    cfg: ReconstructConfig,
+    noise: float,
+    strays: bool = False,
 ) -> QueryPlan:
     r0, s = cfg.r0, cfg.sampling
     floor = _noise_floor(cfg, noise)
@@ -344,10 +365,17 @@ def _baseline(
 
 
 def plan_queries(
-    pts: np.ndarray, tree: cKDTree, grid: Grid, config: ReconstructConfig, *, noise: float = 0.0
+    pts: np.ndarray,
+    tree: cKDTree,
+    grid: Grid,
+    config: ReconstructConfig,
+    *,
+    noise: float = 0.0,
+    strays: bool = False,
 ) -> QueryPlan:
     """The query plan of ``config.mode`` for unit-cube points ``pts`` whose noise
-    (:class:`pipeline.scale.DataScale`, unit-cube units) is ``noise``.
+    (:class:`pipeline.scale.DataScale`, unit-cube units) is ``noise``; ``strays``:
+    the outlier step dropped points from them (the 'strays' padding rule).
 
     Raises
     ------
@@ -356,4 +384,4 @@ def plan_queries(
         while streaming and ends with no evaluated query instead).
     """
     build = _adaptive if config.mode is Mode.ADAPTIVE else _baseline
-    return build(pts, tree, grid, config, noise)
+    return build(pts, tree, grid, config, noise, strays)

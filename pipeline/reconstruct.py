@@ -311,7 +311,9 @@ def _mesh_on_grid(
     """Plan, evaluate, fill and extract on ``cfg``'s grid; self-check the mesh."""
     t = time.perf_counter()
     grid = Grid.for_resolution(cfg.resolution)
-    plan = plan_queries(norm.points, norm.tree, grid, cfg, noise=data.noise)
+    plan = plan_queries(
+        norm.points, norm.tree, grid, cfg, noise=data.noise, strays=norm.n_outliers > 0
+    )
     plan_time = time.perf_counter() - t
     prog("patch", 1.0)
     ev = _evaluate(plan, norm, pc, grid, cfg, predictor, prog)

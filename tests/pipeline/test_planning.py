@@ -41,9 +41,11 @@ def test_radius_never_below_the_noise_floor(mode):
     np.testing.assert_array_equal(r_on, np.maximum(r_off, floor))
 
 
-def _coarse_duplicates(cfg: ReconstructConfig, pts: np.ndarray, noise: float) -> np.ndarray:
+def _coarse_duplicates(
+    cfg: ReconstructConfig, pts: np.ndarray, noise: float, strays: bool = False
+) -> np.ndarray:
     grid = Grid.for_resolution(cfg.resolution)
-    plan = plan_queries(pts, cKDTree(pts), grid, cfg, noise=noise)
+    plan = plan_queries(pts, cKDTree(pts), grid, cfg, noise=noise, strays=strays)
     n = plan.stages["coarse_queries"]
     dup = np.concatenate([c[3] for c in plan.chunks()])[:n]
     assert plan.stages["duplicated_queries"] == int(dup.sum())
@@ -52,9 +54,10 @@ def _coarse_duplicates(cfg: ReconstructConfig, pts: np.ndarray, noise: float) ->
 
 def test_noisy_padding_rules():
     """On noisy data the padding rule is selectable: the paper's (duplicate where
-    sigma > p60, ~40 % of the coarse queries), the centroid everywhere, or duplicate
+    sigma > p60, ~40 % of the coarse queries), the centroid everywhere, duplicate
     where the denoised sigma passes the refinement threshold (a few, on this gently
-    curved sheet); on clean data every rule is the paper's."""
+    curved sheet), or the centroid only where the outlier step found strays; on
+    clean data every rule is the paper's."""
     pts = _noisy_sheet()
     base = dict(mode="adaptive", resolution=96, outliers="off")
     noise = 0.004  # >= 0.2 voxel at 96: noisy
@@ -68,6 +71,9 @@ def test_noisy_padding_rules():
         ReconstructConfig.from_flat(**base, noisy_padding="denoised"), pts, noise
     )
     assert denoised.mean() < 0.1
+    strays = ReconstructConfig.from_flat(**base, noisy_padding="strays")
+    assert not _coarse_duplicates(strays, pts, noise, strays=True).any()
+    np.testing.assert_array_equal(_coarse_duplicates(strays, pts, noise, strays=False), paper)
     clean = _coarse_duplicates(
         ReconstructConfig.from_flat(**base, noisy_padding="centroid"), pts, noise=0.0
     )
