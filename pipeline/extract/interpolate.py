@@ -116,19 +116,22 @@ class GridField:
         f = torch.floor(p)
         t = p - f
         base = (f.long() * self._strides).sum(1)
-        v = self._gather(self._lin_runs, self._off8, base, slot).view(-1, 2, 2, 2)
-        tx, ty, tz = t[:, 0, None], t[:, 1, None, None], t[:, 2, None, None]
-        # value and z-derivative at the four (x, y) edges, then y, then x: lerps
-        vz = torch.lerp(v[..., 0], v[..., 1], tz)  # (m, 2, 2)
-        dz = v[..., 1] - v[..., 0]
-        both = torch.stack([vz, dz], 1)  # (m, 2, 2, 2): [value | d/dz], x, y
-        yl = torch.lerp(both[..., 0], both[..., 1], ty)  # (m, 2, 2): [value | d/dz], x
-        dy = vz[..., 1] - vz[..., 0]  # (m, 2)
-        u = torch.lerp(yl[:, 0, 0], yl[:, 0, 1], tx[:, 0])
-        gx = yl[:, 0, 1] - yl[:, 0, 0]
-        gy = torch.lerp(dy[:, 0], dy[:, 1], tx[:, 0])
-        gz = torch.lerp(yl[:, 1, 0], yl[:, 1, 1], tx[:, 0])
-        return u, torch.stack([gx, gy, gz], 1)
+        v = self._gather(self._lin_runs, self._off8, base, slot).view(-1, 4, 2)
+        tx, ty, tz = t[:, 0], t[:, 1:2], t[:, 2:3]
+        # the four (x, y) edges of the cell along z, ordered x0y0, x0y1, x1y0, x1y1:
+        # value and d/dz there, then along y (at x0, x1), then along x; no stacking
+        v0, v1 = v[..., 0], v[..., 1]
+        vz = torch.lerp(v0, v1, tz)
+        dz = v1 - v0
+        a = torch.lerp(vz[:, 0::2], vz[:, 1::2], ty)  # value at x0, x1
+        az = torch.lerp(dz[:, 0::2], dz[:, 1::2], ty)  # d/dz at x0, x1
+        ay = vz[:, 1::2] - vz[:, 0::2]  # d/dy at x0, x1 (of the z-lerped values)
+        u = torch.lerp(a[:, 0], a[:, 1], tx)
+        g = torch.empty(len(u), 3, dtype=u.dtype, device=u.device)
+        g[:, 0] = a[:, 1] - a[:, 0]
+        g[:, 1] = torch.lerp(ay[:, 0], ay[:, 1], tx)
+        g[:, 2] = torch.lerp(az[:, 0], az[:, 1], tx)
+        return u, g
 
     def cubic(
         self, x: torch.Tensor, *, slot: str | None = None
