@@ -346,6 +346,7 @@ def _mesh_on_grid(
             lambda p: _evaluate(p, norm, pc, grid, cfg, predictor, prog),
         )
         n_filled -= n_near
+        plan.stages["near_zero_sites"] = n_near  # filled sites the pass evaluated
     t = time.perf_counter()
     blur = smoothing_sigma(cfg.extract.smooth, data.noise, grid.h)
     udf = smooth_field(udf, blur, grid.h)

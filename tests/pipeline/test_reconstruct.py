@@ -154,6 +154,7 @@ def test_near_zero_pass_evaluates_the_filled_sites_by_the_zero_set(standins, mon
     added = cn["queries_evaluated"] - co["queries_evaluated"]
     assert added > 0.2 * co["queries_evaluated"]  # a band of ~3 fine sites across the surface
     assert cn["queries_filled"] == co["queries_filled"] - added
+    assert on.report["stages"]["near_zero_sites"] == added
     assert (
         cn["queries_evaluated"] + cn["queries_filled"]
         == co["queries_evaluated"] + co["queries_filled"]
