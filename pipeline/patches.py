@@ -20,11 +20,14 @@ Padding only repeats points, so :func:`build_sets` gives the same patches as
 weighted sets: each distinct point once with its number of copies (a 20-point
 patch padded with 108 centroids is 21 slots). The network evaluates them with
 the per-point work done once per distinct point
-(:meth:`pipeline.udf.UDFPredictor.predict` with ``weights``); the pipeline uses
-these, :func:`build_patches` is the K-slot reference (and the training data's form).
+(:meth:`pipeline.udf.UDFPredictor.predict` with ``weights``); the pipeline takes
+them in size groups (:func:`grouped_sets`), :func:`build_patches` is the K-slot
+reference (and the training data's form).
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -35,7 +38,7 @@ __all__ = [
     "build_sets",
     "hashed_uniform",
     "lattice_keys",
-    "patch_counts",
+    "grouped_sets",
     "resample_columns",
     "size_groups",
 ]
@@ -139,14 +142,6 @@ def _selection(
     return counts, dup, np.flatnonzero(counts > 0)
 
 
-def patch_counts(
-    neighbours: Neighbours, radius: np.ndarray | float, min_points: int = 6
-) -> np.ndarray:
-    """(m,) int64 points in each query's patch before resampling (the ``counts`` of
-    :func:`build_patches` and :func:`build_sets`)."""
-    return _selection(neighbours, radius, False, min_points)[0]
-
-
 def size_groups(counts: np.ndarray, k: int, bounds: tuple[int, ...] = (32, 64)) -> list[np.ndarray]:
     """Rows of queries grouped by the slots their weighted set needs (at most each of
     ``bounds``, then the rest): :func:`build_sets` of a group is as wide as its
@@ -200,6 +195,50 @@ def build_sets(
     counts, dup, rows = _selection(neighbours, radius, duplicate, min_points)
     if len(rows) == 0:
         return np.zeros((m, 1, 3), np.float32), np.zeros((m, 1), np.float32), counts
+    patch, weights = _sets(points, neighbours, counts, dup, rows, k, rng, site_keys)
+    if len(rows) == m:
+        return patch, weights, counts
+    out = np.zeros((m, patch.shape[1], 3), dtype=np.float32)
+    out[rows] = patch
+    w_out = np.zeros((m, patch.shape[1]), dtype=np.float32)
+    w_out[rows] = weights
+    return out, w_out, counts
+
+
+def grouped_sets(
+    points: np.ndarray,
+    neighbours: Neighbours,
+    radius: np.ndarray | float,
+    *,
+    k: int = 128,
+    duplicate: np.ndarray | bool = False,
+    min_points: int = 6,
+    site_keys: np.ndarray | None = None,
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The :func:`build_sets` of the queries that have a point, in groups of similar
+    size (:func:`size_groups`), each group as wide as its widest set: yields
+    ``(rows, points, weights)``. Queries with no point in reach are left out (the
+    pipeline fills them). Without ``site_keys`` each group draws its own random
+    subsets (the pipeline always passes keys)."""
+    counts, dup, rows = _selection(neighbours, radius, duplicate, min_points)
+    rng = np.random.default_rng(0)
+    pts = np.asarray(points, dtype=np.float32)  # once for every group
+    for g in size_groups(counts[rows], k):
+        patch, weights = _sets(pts, neighbours, counts, dup, rows[g], k, rng, site_keys)
+        yield rows[g], patch, weights
+
+
+def _sets(
+    points: np.ndarray,
+    neighbours: Neighbours,
+    counts: np.ndarray,
+    dup: np.ndarray,
+    rows: np.ndarray,
+    k: int,
+    rng: np.random.Generator,
+    site_keys: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted sets (see :func:`build_sets`) of the given ``rows`` (counts >= 1)."""
     c = counts[rows]
     d = dup[rows]
     big = c > k
@@ -228,14 +267,7 @@ def build_sets(
         lists = neighbours.index[rows[brow], :g]
         ids[brow] = np.take_along_axis(lists, cols, axis=1)
         weights[brow] = 1.0
-    patch = np.take(pts, ids, axis=0)
-    if len(rows) == m:
-        return patch, weights, counts
-    out = np.zeros((m, s, 3), dtype=np.float32)
-    out[rows] = patch
-    w_out = np.zeros((m, s), dtype=np.float32)
-    w_out[rows] = weights
-    return out, w_out, counts
+    return np.take(pts, ids, axis=0), weights
 
 
 def build_patches(

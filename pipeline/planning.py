@@ -198,7 +198,7 @@ def _adaptive(
     grid: Grid,
     cfg: ReconstructConfig,
     noise: float,
-    strays: bool = False,
+    strays: bool,
 ) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
     coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
@@ -331,12 +331,7 @@ def near_zero_plan(
 
 
 def _baseline(
-    pts: np.ndarray,
-    tree: cKDTree,
-    grid: Grid,
-    cfg: ReconstructConfig,
-    noise: float,
-    strays: bool = False,
+    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float
 ) -> QueryPlan:
     r0, s = cfg.r0, cfg.sampling
     floor = _noise_floor(cfg, noise)
@@ -383,5 +378,6 @@ def plan_queries(
         No coarse query has enough points (adaptive; the baseline finds out
         while streaming and ends with no evaluated query instead).
     """
-    build = _adaptive if config.mode is Mode.ADAPTIVE else _baseline
-    return build(pts, tree, grid, config, noise, strays)
+    if config.mode is Mode.ADAPTIVE:
+        return _adaptive(pts, tree, grid, config, noise, strays)
+    return _baseline(pts, tree, grid, config, noise)  # centroid padding: strays moot

@@ -39,7 +39,7 @@ from .jsonutil import jsonable
 from .meshio import save_mesh
 from .normalise import UnitCube, fit_unit_cube
 from .outliers import find_outliers
-from .patches import build_sets, patch_counts, size_groups
+from .patches import grouped_sets
 from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
@@ -204,23 +204,17 @@ def _evaluate(
             patch_time += time.perf_counter() - t
             break
         sites, nb, radius, duplicate = item
-        radius = np.broadcast_to(np.asarray(radius, dtype=np.float32), (len(sites),))
-        duplicate = np.broadcast_to(np.asarray(duplicate, dtype=bool), (len(sites),))
-        min_points = cfg.sampling.min_neighbours + 1
-        keys = site_keys(grid, norm.unit, pc.offset, sites, cfg.sampling.seed)
-        counts = patch_counts(nb, radius, min_points)
-        valid = np.flatnonzero(counts > 0)  # sites with no point in reach: left to the fill
-        # patches grouped by size: each group's sets are as wide as its widest
-        for rows in (valid[g] for g in size_groups(counts[valid], k)):
-            patches, weights, _ = build_sets(
-                norm.points,
-                nb.take(rows),
-                radius[rows],
-                k=k,
-                duplicate=duplicate[rows],
-                min_points=min_points,
-                site_keys=keys[rows],
-            )
+        # patches grouped by size, each group's sets as wide as its widest; sites with
+        # no point in reach are left out (the fill covers them)
+        for rows, patches, weights in grouped_sets(
+            norm.points,
+            nb,
+            radius,
+            k=k,
+            duplicate=duplicate,
+            min_points=cfg.sampling.min_neighbours + 1,
+            site_keys=site_keys(grid, norm.unit, pc.offset, sites, cfg.sampling.seed),
+        ):
             group = sites[rows]
             queries = grid.xyz(group).astype(np.float32)
             patch_time += time.perf_counter() - t

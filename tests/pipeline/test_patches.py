@@ -6,6 +6,7 @@ from scipy.spatial import cKDTree
 from pipeline.patches import (
     build_patches,
     build_sets,
+    grouped_sets,
     hashed_uniform,
     resample_columns,
     size_groups,
@@ -143,3 +144,28 @@ def test_size_groups_partition_rows_by_set_width():
     groups = size_groups(counts, 128)
     assert [g.tolist() for g in groups] == [[0, 1, 6], [2, 3], [4, 5]]
     assert [g.tolist() for g in size_groups(counts, 16)] == [list(range(7))]
+
+
+def test_grouped_sets_are_the_sets_of_their_rows():
+    """grouped_sets: every query with a point in exactly one group, each group as
+    wide as its widest set, each row the build_sets row cut to that width."""
+    rng = np.random.default_rng(4)
+    pts = np.c_[rng.uniform(-0.5, 0.5, (6000, 2)), 0.01 * rng.normal(size=6000)]
+    q = np.c_[rng.uniform(-0.6, 0.6, (300, 2)), rng.uniform(-0.05, 0.05, 300)]
+    q[0] = [5.0, 5.0, 5.0]  # nothing in reach
+    nb = gather_neighbours(cKDTree(pts), q, radius=0.08, k=256)
+    radius = rng.choice([0.01, 0.03, 0.08], len(q))
+    dup = rng.random(len(q)) < 0.5
+    keys = np.arange(len(q), dtype=np.uint64)
+    s, w, counts = build_sets(pts, nb, radius, k=128, duplicate=dup, site_keys=keys)
+    seen = []
+    groups = list(grouped_sets(pts, nb, radius, k=128, duplicate=dup, site_keys=keys))
+    assert len(groups) > 1
+    for rows, gs, gw in groups:
+        width = gs.shape[1]
+        assert (gw[:, -1] > 0).any() or width == 1
+        np.testing.assert_array_equal(gs, s[rows, :width])
+        np.testing.assert_array_equal(gw, w[rows, :width])
+        assert (w[rows, width:] == 0).all()
+        seen.append(rows)
+    np.testing.assert_array_equal(np.sort(np.concatenate(seen)), np.flatnonzero(counts > 0))
