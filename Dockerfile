@@ -29,7 +29,9 @@ RUN useradd --create-home --uid 10001 geola \
     && chown geola /data /spool
 USER geola
 
-ENV GEOLA_STORAGE_DIR=/data/storage \
+# numba keeps its compiled kernels (the CPU shrink) in the user's cache: compiled once
+ENV NUMBA_CACHE_DIR=/home/geola/.cache/numba \
+    GEOLA_STORAGE_DIR=/data/storage \
     GEOLA_TEMP_DIR=/spool
 EXPOSE 8000
 

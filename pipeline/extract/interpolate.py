@@ -56,12 +56,19 @@ class GridField:
         self.origin = torch.as_tensor(np.asarray(origin, dtype=np.float32), device=device)
         padded = np.pad(udf, _PAD, mode="edge")
         self.shape = padded.shape
+        #: the padded |d| block and its origin as numpy, for the compiled CPU
+        #: shrink (:mod:`pipeline.extract.shrink_kernels`), which clamps as ``linear``
+        self.table = padded
+        self.pad = _PAD
+        self.origin_index = np.asarray(origin, dtype=np.float32)
         # linear: |d| itself; cubic: B-spline coefficients of d^2 (interpolating)
         self._lin = torch.as_tensor(padded.ravel(), device=device)
         sq = padded * padded
         if kind == "bspline":
             sq = ndimage.spline_filter(sq.astype(np.float64), order=3, mode="mirror")
-        self._cub = torch.as_tensor(sq.astype(np.float32, copy=False).ravel(), device=device)
+        sq = sq.astype(np.float32, copy=False)
+        self.table_sq = sq  # the cubic's coefficients as numpy (the compiled projection)
+        self._cub = torch.as_tensor(sq.ravel(), device=device)
         a, b, c = self.shape
         self._strides = torch.tensor([b * c, c, 1], dtype=torch.int64, device=device)
         # a stencil is 16 (cubic) or 4 (linear) runs of 4 or 2 sites contiguous

@@ -71,6 +71,10 @@ class ShrinkSchedule:
     #: (docs/extract.md). ``converged_fraction=0.01`` is the setting that was measured.
     converged_fraction: float = 0.0
     check_every: int = 5
+    #: run the first phase with the compiled CPU kernels where it applies
+    #: (:mod:`pipeline.extract.shrink_kernels`: 10x less time, same arithmetic);
+    #: False keeps the torch loop (the reference)
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         for name in (
@@ -149,7 +153,8 @@ def shrink_cover(
     src = np.r_[edges[:, 0], edges[:, 1]]
     dst = np.r_[edges[:, 1], edges[:, 0]]
     deg = np.bincount(src, minlength=nv).astype(np.float64)
-    neighbours = _csr(src, dst, 1.0 / np.maximum(deg[src], 1), (nv, nv), device)
+    nb_sp = _csr_scipy(src, dst, 1.0 / np.maximum(deg[src], 1), (nv, nv))
+    neighbours = _torch_csr(nb_sp, device)
     rows = np.repeat(np.arange(nf), 3)
     to_centroid = _csr(rows, faces.ravel(), np.full(3 * nf, 1 / 3), (nf, nv), device)
     # scatter of face gradients to vertices: V/(3F) sum over the vertex's faces
@@ -188,6 +193,11 @@ def shrink_cover(
 
     done = s.iterations
     converge = s.converged_fraction > 0 and not resume
+    compiled = _compiled_first_phase(field, s, x)
+    if compiled is not None:
+        done = compiled(x, m1, m2, w, nb_sp, first, step, converge, progress, total)
+        step += done - first
+        first = s.iterations  # the loop below has nothing left to run
     for it in range(first, s.iterations):
         fine = s.cubic_from is not None and it >= s.cubic_from
         evaluate = field.cubic if fine else field.linear
@@ -231,9 +241,15 @@ def shrink_cover(
             adam(g, lr)
             if progress is not None:
                 progress((s.iterations + it + 1) / total)
-    for _ in range(s.projections):
-        u, g = field.cubic(x, slot="vertices")
-        x.sub_(g * (u / (g * g).sum(1).clamp(min=0.25))[:, None])
+    if s.projections and _compiled_projection(field, s, x):
+        from pipeline.extract import shrink_kernels as K
+
+        K.project(x.numpy(), field.table_sq, field.origin_index.astype(np.float64),
+                  float(field.pad), s.projections)  # fmt: skip
+    else:
+        for _ in range(s.projections):
+            u, g = field.cubic(x, slot="vertices")
+            x.sub_(g * (u / (g * g).sum(1).clamp(min=0.25))[:, None])
     if s.unfold_passes:
         if pairs is None:
             pairs = face_adjacency(faces, eoc)[0]
@@ -278,16 +294,84 @@ def _unfold(
         x[vid] = y - g * (u / (g * g).sum(1).clamp(min=0.25))[:, None]
 
 
+def _compiled_first_phase(field: Field, s: ShrinkSchedule, x: torch.Tensor):
+    """The compiled CPU loop of the first phase, or None where it does not apply.
+
+    It applies when the phase is the trilinear grid field throughout (no cubic
+    switch, no centroid term: the default schedule) on a CPU tensor; anything
+    else runs the torch loop, which is also the reference the kernels are
+    tested against.
+    """
+    if not s.compiled or x.device.type != "cpu":
+        return None
+    if s.cubic_from is not None or s.centroids_from is not None:
+        return None
+    table = getattr(field, "table", None)
+    if table is None:
+        return None
+    from pipeline.extract import shrink_kernels as K
+
+    origin = field.origin_index.astype(np.float64)
+    pad = float(field.pad)
+
+    def run(x, m1, m2, w, nb, first, step, converge, progress, total) -> int:
+        xn, m1n, m2n = x.numpy(), m1.numpy(), m2.numpy()  # shared memory: updated in place
+        wn = np.ascontiguousarray(w.numpy()[:, 0])
+        indptr, indices = nb.indptr.astype(np.int64), nb.indices.astype(np.int64)
+        data = nb.data.astype(np.float32)
+        g = np.empty_like(xn)
+        y = np.empty_like(xn)
+        nv = len(xn)
+        key = np.full(nv, -1, dtype=np.int64)
+        corners = np.empty((nv, 8), dtype=np.float32)
+        for it in range(first, s.iterations):
+            step += 1
+            scale = _lr(it, s) * math.sqrt(1 - s.beta2**step) / (1 - s.beta1**step)
+            check = converge and it >= s.warmup and (it + 1) % s.check_every == 0
+            K.gradient_pass(xn, table, origin, pad, indptr, indices, data, wn, g, y, key, corners)
+            far = K.adam_pass(
+                xn, g, y, indptr, indices, data, 2.0 * s.laplacian, m1n, m2n,
+                s.beta1, s.beta2, scale, s.tolerance if check else -1.0,
+            )  # fmt: skip
+            if progress is not None:
+                progress((it + 1) / total)
+            if check and far / max(nv, 1) < s.converged_fraction:
+                return it + 1
+        return s.iterations
+
+    return run
+
+
+def _compiled_projection(field: Field, s: ShrinkSchedule, x: torch.Tensor) -> bool:
+    """Whether the compiled projection applies: a Catmull-Rom grid field on a CPU."""
+    return (
+        s.compiled
+        and x.device.type == "cpu"
+        and getattr(field, "table_sq", None) is not None
+        and getattr(field, "kind", None) == "catmull-rom"
+    )
+
+
+def _csr_scipy(
+    rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int]
+) -> sparse.csr_matrix:
+    """A CSR matrix from COO arrays, duplicates summed (scipy's conversion is
+    linear time; torch's coalesce sorts)."""
+    m = sparse.csr_matrix((vals, (rows, cols)), shape=shape)
+    m.sum_duplicates()
+    return m
+
+
 def _csr(
     rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int], device
 ) -> torch.Tensor:
-    """A float32 CSR matrix on ``device`` from COO arrays (duplicates summed).
+    """A float32 CSR matrix on ``device`` from COO arrays (duplicates summed)."""
+    return _torch_csr(_csr_scipy(rows, cols, vals, shape), device)
 
-    Built by scipy (its COO-to-CSR conversion is linear time; torch's coalesce
-    sorts) and handed over as CSR arrays.
-    """
-    m = sparse.csr_matrix((vals, (rows, cols)), shape=shape)
-    m.sum_duplicates()
+
+def _torch_csr(m: sparse.csr_matrix, device) -> torch.Tensor:
+    """``m`` as a float32 torch CSR tensor on ``device``."""
+    shape = m.shape
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta"
         return torch.sparse_csr_tensor(

@@ -107,6 +107,10 @@ class SyntheticConfig:
     min_points: int = 8  # fewer neighbours: the pipeline drops the query
     queries_per_surface: int = 4
     heavy_noise: tuple[float, float] = (0.1, 0.35)  # ``noisy_sheets``: sigma ~ U(lo, hi) r
+    # the sheet families ``noisy_sheets`` draws its geometry from: heavy noise on two
+    # sheets closer than the noise teaches the field to merge them (``two_sheet`` lost
+    # 2.4 % in the lidar2 fine-tune), so a run may leave ``two_sheet`` out
+    heavy_noise_bases: tuple[str, ...] = SHEET_FAMILIES
     scan: dict[str, Any] = field(default_factory=lambda: dict(SCAN_DEFAULTS))  # scanned families
 
 
@@ -496,7 +500,8 @@ def _generate_family(
         nb = min(block, n_surf - s0)
         base = name
         if name == "noisy_sheets":  # the sheet geometry of one family, heavy noise
-            base = SHEET_FAMILIES[rng.integers(0, len(SHEET_FAMILIES))]
+            bases = cfg.heavy_noise_bases
+            base = bases[rng.integers(0, len(bases))]
         groups, centre = _make_sheets(base, nb, rng, cfg)
         qs = _sample_queries(centre, rng, cfg, m)  # (nb, m, 3)
         n_in = np.exp(rng.uniform(*np.log(cfg.n_in), nb))
