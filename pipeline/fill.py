@@ -124,6 +124,7 @@ def fill_grid(
     spacing: float | None = None,
     gate: float = 1.25,
     partial: bool = True,
+    compiled: bool = True,
 ) -> int:
     """Fill, in place, the unknown sites whose needed neighbours are known.
 
@@ -152,6 +153,10 @@ def fill_grid(
         Then fill what is still unknown but has some known neighbours of the
         previous kind with their mean (:func:`_fill_partial`); False keeps the
         strict rule (a site needs all its neighbours).
+    compiled : bool
+        Run the compiled loop (:mod:`pipeline.fill_kernels`: the same values,
+        ~10x less time) where the grid is a C-contiguous float32 array; False
+        runs the numpy slices below (the reference).
 
     Returns
     -------
@@ -171,6 +176,15 @@ def fill_grid(
     if rule == "kink" and not (spacing is not None and spacing > 0):
         raise ValueError(f"rule 'kink' needs the grid spacing > 0, got {spacing}")
     h = float(spacing or 0.0)
+    if (
+        compiled
+        and grid.dtype == np.float32
+        and grid.flags.c_contiguous
+        and known.flags.c_contiguous
+    ):
+        from .fill_kernels import CLASSES, fill_classes
+
+        return int(fill_classes(grid, known, CLASSES, rule == "kink", h, float(gate), partial))
     filled = 0
     for n_odd in (1, 2, 3):
         parities = [p for p in np.ndindex(2, 2, 2) if sum(p) == n_odd]

@@ -131,3 +131,28 @@ def test_kink_fill_needs_a_spacing_and_a_known_rule():
         fill_grid(g, k, rule="kink")
     with pytest.raises(ValueError, match="rule"):
         fill_grid(g, k, rule="cubic", spacing=0.1)
+
+
+@pytest.mark.parametrize("rule", ["paper", "kink"])
+@pytest.mark.parametrize("partial", [True, False])
+@pytest.mark.parametrize("density", [0.3, 0.9])
+def test_compiled_fill_gives_the_numpy_values(rule: str, partial: bool, density: float) -> None:
+    """pipeline.fill_kernels against the numpy slices (the reference): the same
+    sites filled with bit-identical values, on a kinked field (a plane's
+    distance, so "kink" fires) with random holes in the coarse lattice and a few
+    evaluated fine sites."""
+    rng = np.random.default_rng(int(density * 10) + partial)
+    n = 33
+    x = np.arange(n) / (n - 1)
+    g = np.abs(x[:, None, None] - 0.43 + 0.2 * x[None, :, None] - 0.1 * x[None, None, :])
+    g = (g + rng.random((n, n, n)) * 0.005).astype(np.float32)
+    known = np.zeros((n, n, n), bool)
+    known[::2, ::2, ::2] = rng.random(known[::2, ::2, ::2].shape) < density
+    known |= rng.random(known.shape) < 0.05
+    g[~known] = 10.0
+    a, ka, b, kb = g.copy(), known.copy(), g.copy(), known.copy()
+    na = fill_grid(a, ka, rule=rule, spacing=1 / (n - 1), partial=partial, compiled=False)
+    nb = fill_grid(b, kb, rule=rule, spacing=1 / (n - 1), partial=partial, compiled=True)
+    assert na == nb > 0
+    assert np.array_equal(ka, kb)
+    assert np.array_equal(a, b)
