@@ -101,10 +101,25 @@ class NoisyPadding(StrEnum):
 
 
 class OutlierMode(StrEnum):
-    """``auto`` drops stray points (:mod:`pipeline.outliers`); ``off`` keeps all."""
+    """``auto`` drops stray points (:mod:`pipeline.outliers`); ``plane`` also drops
+    the points far off the plane of their neighbours (``find_outliers(plane_ratio=)``:
+    strays that landed near a surface); ``off`` keeps all."""
 
     AUTO = "auto"
+    PLANE = "plane"
     OFF = "off"
+
+    @property
+    def plane_ratio(self) -> float | None:
+        """The plane test's residual ratio in this mode (None: not run)."""
+        return PLANE_RATIO if self is OutlierMode.PLANE else None
+
+
+#: residual / plane RMS beyond which ``outliers=plane`` drops a point: on the
+#: clean and noisy EVAL clouds of the cube without bottom and the chair, 0-2 and
+#: 24-33 points of 50k pass 4 (Gaussian tails), against 25-36 % of the strays
+#: the spacing test keeps
+PLANE_RATIO = 4.0
 
 
 #: r0 is stated at this resolution and scaled by REFERENCE_RESOLUTION / resolution,
@@ -220,7 +235,9 @@ class SamplingConfig:
         "stays 2 x 1.35 r0; the automatic tiles of an auto grid keep scale_cap and a wider "
         "overlap, so sparse parts keep their patches as on one grid)",
     )
-    outliers: OutlierMode = _opt(OutlierMode.AUTO, "drop stray points before patching (auto|off)")
+    outliers: OutlierMode = _opt(
+        OutlierMode.AUTO, "drop stray points before patching (auto|plane|off)"
+    )
     seed: int = _opt(0, "seed of the random patch subsets")
 
     def __post_init__(self) -> None:

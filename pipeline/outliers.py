@@ -76,6 +76,8 @@ def find_outliers(
     min_ratio: float = 3.0,
     local_ratio: float = 2.0,
     max_variation: float = 0.1,
+    plane_ratio: float | None = None,
+    min_planarity: float = 10.0,
     tree: cKDTree | None = None,
 ) -> OutlierResult:
     """Flag stray points of a cloud (any units: every test is relative).
@@ -90,6 +92,18 @@ def find_outliers(
        its ``context`` nearest neighbours (a stray beside denser points), or the
        surface variation of those neighbours exceeds ``max_variation`` (the
        neighbourhood is a 3D haze, not a surface: 0 on a plane, 1/3 isotropic).
+
+    With ``plane_ratio``, a point is also dropped, whatever its spacing, when
+    it lies off the plane of its ``context`` nearest neighbours by more than
+    ``plane_ratio`` times that plane's RMS residual (sqrt of the smallest
+    eigenvalue of their covariance), where the neighbours are clearly a plane
+    (middle eigenvalue >= ``min_planarity`` x the smallest: a scan line's
+    collinear neighbours or an edge's two faces are not tested). Why: a stray
+    that lands within a few spacings of a surface (EVAL.md ``outliers``: 7-75 %
+    of the moved points end 0.01-0.03 from the GT, on the cube without bottom
+    mostly on the clamp planes 0.02 off its faces) is as dense as the surface
+    around it, so test 1 never makes it a candidate; the network then sees a
+    point 4-8 voxels off the surface in every patch around it.
 
     Parameters
     ----------
@@ -106,6 +120,11 @@ def find_outliers(
         Spacing relative to the neighbourhood's median that marks a stray.
     max_variation : float
         Surface variation above which a sparse neighbourhood is not a surface.
+    plane_ratio : float, optional
+        Residual / plane RMS above which a point is off its neighbours' plane
+        (None: the test is off).
+    min_planarity : float
+        Eigenvalue ratio (middle / smallest) that makes a neighbourhood a plane.
     tree : cKDTree, optional
         A tree over ``points`` (reused when the caller has one).
 
@@ -143,5 +162,23 @@ def find_outliers(
         stray = spacing[c] > local_ratio * local
         haze = surface_variation(p[idx[c]]) > max_variation
         drop[c] = stray | haze
+    if plane_ratio is not None:
+        drop |= _off_plane(p, idx, plane_ratio, min_planarity)
     keep = ~drop
     return OutlierResult(keep, spacing, threshold, int(len(cand)), int(drop.sum()))
+
+
+def _off_plane(p: np.ndarray, idx: np.ndarray, ratio: float, planarity: float) -> np.ndarray:
+    """Points farther than ``ratio`` RMS residuals from the plane of their
+    neighbours ``idx`` (the point itself excluded), where those form a plane."""
+    out = np.zeros(len(p), dtype=bool)
+    for s in range(0, len(p), _CHUNK):
+        q = p[idx[s : s + _CHUNK]]
+        c = q.mean(axis=1)
+        x = q - c[:, None]
+        w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", x, x) / q.shape[1])
+        w = np.maximum(w, 0.0)
+        res = np.abs(np.einsum("ni,ni->n", p[s : s + _CHUNK] - c, v[:, :, 0]))
+        plane = w[:, 1] >= planarity * w[:, 0]
+        out[s : s + _CHUNK] = plane & (res > ratio * np.sqrt(w[:, 0]))
+    return out

@@ -153,9 +153,9 @@ def _normalise(pc: PointCloud, cfg: ReconstructConfig, unit: UnitCube | None) ->
     unit = unit if fixed else fit_unit_cube(pc.points)
     pts = unit.forward(pc.points)
     n_out, stats = 0, {"mode": cfg.sampling.outliers.value}
-    if cfg.sampling.outliers is OutlierMode.AUTO:  # stray points make blobs
+    if cfg.sampling.outliers is not OutlierMode.OFF:  # stray points make blobs
         t = time.perf_counter()
-        found = find_outliers(pts)
+        found = find_outliers(pts, plane_ratio=cfg.sampling.outliers.plane_ratio)
         if found.n_dropped and found.keep.sum() >= MIN_POINTS:
             n_out = found.n_dropped
             if not fixed:

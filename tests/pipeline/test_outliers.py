@@ -118,6 +118,48 @@ def test_real_scans_keep_nearly_all(name, min_keep):
     assert find_outliers(pts).keep.mean() >= min_keep
 
 
+def test_plane_mode_finds_strays_near_a_surface():
+    """Strays 3-6 spacings off a noisy sphere are as dense as the surface, so the
+    spacing test keeps them; the plane test (``outliers=plane``) finds most of
+    them and drops almost no surface point."""
+    from pipeline.config import PLANE_RATIO
+
+    rng = np.random.default_rng(11)
+    surf = sphere_points(40_000, seed=9)  # spacing ~ 0.0045
+    surf = surf + rng.normal(0, 0.001, surf.shape)
+    u = rng.normal(size=(400, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    near = u * (0.5 + rng.choice([-1, 1], 400)[:, None] * rng.uniform(0.015, 0.03, (400, 1)))
+    pts = np.vstack([surf, near])
+    assert (~find_outliers(pts).keep[len(surf) :]).mean() < 0.2  # the spacing test misses them
+    r = find_outliers(pts, plane_ratio=PLANE_RATIO)
+    assert (~r.keep[len(surf) :]).mean() >= 0.8
+    assert r.keep[: len(surf)].mean() >= 0.999
+
+
+@pytest.mark.parametrize(
+    "name, min_keep",
+    [("pcl_car6.pcd", 0.995), ("pdal_sample_c.las", 0.995), ("laspy_simple.las", 0.98)],
+)
+def test_plane_mode_keeps_real_scans(name, min_keep):
+    pc = read_points(SCANS / name)
+    pts = fit_unit_cube(pc.points).forward(pc.points)
+    assert find_outliers(pts, plane_ratio=4.0).keep.mean() >= min_keep
+
+
+def test_plane_mode_keeps_thin_and_lidar_like_clouds():
+    """The planarity guard: a thin cylinder (neighbours around a circle) and a
+    scan-line ground (collinear neighbours at range) are not plane-tested away."""
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, 2 * np.pi, 20_000)
+    cyl = np.c_[0.01 * np.cos(a), 0.01 * np.sin(a), rng.uniform(-0.5, 0.5, 20_000)]
+    assert find_outliers(cyl, plane_ratio=4.0).keep.mean() >= 0.99
+    ring = np.repeat(np.linspace(0.02, 0.5, 40), 1000)  # 40 rings, 1000 points each
+    t = rng.uniform(0, 2 * np.pi, len(ring))
+    ground = np.c_[ring * np.cos(t), ring * np.sin(t), rng.normal(0, 1e-4, len(ring))]
+    assert find_outliers(ground, plane_ratio=4.0).keep.mean() >= 0.99
+
+
 def test_scale_free():
     surf = sphere_points(10_000, seed=7)
     pts = np.vstack([surf, plant(surf, 300, min_dist=0.08, seed=8)])
