@@ -56,6 +56,7 @@ def one_layer(
     *,
     settings: CutSettings | None = None,
     adjacency: tuple[np.ndarray, np.ndarray] | None = None,
+    edges: np.ndarray | None = None,
 ) -> tuple[np.ndarray, CutReport]:
     """Choose the faces of one layer of a shrunk double cover.
 
@@ -72,6 +73,8 @@ def one_layer(
     faces : (f, 3) int
     adjacency : (pairs, edge_ids), optional
         ``face_adjacency(faces)`` when the caller has it.
+    edges : (e, 2) int, optional
+        ``face_edges(faces)[0]`` (what ``edge_ids`` index), when the caller has it.
 
     Returns
     -------
@@ -89,7 +92,12 @@ def one_layer(
     cen = tri.mean(1)
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    pairs_all, edge_ids = face_adjacency(faces) if adjacency is None else adjacency
+    if adjacency is None or edges is None:
+        edges, eoc, _ = face_edges(faces)
+        adjacency = face_adjacency(faces, eoc) if adjacency is None else adjacency
+    pairs_all, edge_ids = adjacency
+    # the length of every edge once: a pair's shared edge is edge_ids' entry
+    edge_len = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
     comp = face_components(faces, pairs_all)
     n_comp = int(comp.max()) + 1
     rep.components = n_comp
@@ -142,7 +150,7 @@ def one_layer(
         pc = np.where(pf >= 0, comp[np.maximum(pf, 0)], c)
         pin = (pc != c) & (major_of[pc] == c)
         side, imb, tries = _cut_component(
-            fidx, pairs_all[sel], edge_ids[sel], vertices, faces, nrm, partner, s, rng, local, pin
+            fidx, pairs_all[sel], edge_len[edge_ids[sel]], nrm, partner, s, rng, local, pin
         )
         rep.imbalance.append(imb)
         rep.retries += tries
@@ -188,9 +196,7 @@ def _partners(cen: np.ndarray, nrm: np.ndarray, radius: float) -> np.ndarray:
 def _cut_component(
     fidx: np.ndarray,
     pairs: np.ndarray,
-    edge_ids: np.ndarray,
-    vertices: np.ndarray,
-    faces: np.ndarray,
+    shared: np.ndarray,
     nrm: np.ndarray,
     partner: np.ndarray,
     s: CutSettings,
@@ -198,14 +204,15 @@ def _cut_component(
     local: np.ndarray | None = None,
     pin: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, int]:
-    """Min-cut one sausage into its two layers; returns the source side (local mask)."""
+    """Min-cut one sausage into its two layers; returns the source side (local mask).
+    ``shared`` is the length of each pair's shared edge."""
     n = len(fidx)
-    local = np.full(len(faces), -1, dtype=np.int64) if local is None else local
+    local = np.full(len(nrm), -1, dtype=np.int64) if local is None else local
     local[fidx] = np.arange(n)
     try:
         if pin is None:
             pin = np.zeros(n, dtype=bool)
-        return _cut_layers(fidx, pairs, local, vertices, faces, nrm, partner, s, rng, pin)
+        return _cut_layers(fidx, pairs, shared, local, nrm, partner, s, rng, pin)
     finally:
         local[fidx] = -1
 
@@ -213,9 +220,8 @@ def _cut_component(
 def _cut_layers(
     fidx: np.ndarray,
     pairs: np.ndarray,
+    shared: np.ndarray,
     local: np.ndarray,
-    vertices: np.ndarray,
-    faces: np.ndarray,
     nrm: np.ndarray,
     partner: np.ndarray,
     s: CutSettings,
@@ -225,8 +231,6 @@ def _cut_layers(
     n = len(fidx)
     a, b = local[pairs[:, 0]], local[pairs[:, 1]]
     cos = (nrm[pairs[:, 0]] * nrm[pairs[:, 1]]).sum(1)
-    # shared edge length
-    shared = _shared_edge_length(vertices, faces, pairs)
     cap = shared * np.exp(s.steepness * (np.clip(cos, -1, 1) - 1.0)) + 1e-9
     smooth = cos > s.smooth_cos
     graph = sparse.coo_matrix(
@@ -277,16 +281,6 @@ def _cut_layers(
     return best[1], best[0], tries
 
 
-def _shared_edge_length(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """Length of the edge shared by each face pair, (p,) float."""
-    fa, fb = faces[pairs[:, 0]], faces[pairs[:, 1]]
-    common = (fa[:, :, None] == fb[:, None, :]).any(2)  # (p, 3): corners of fa in fb
-    # the two shared corners of fa, in order
-    order = np.argsort(~common, axis=1, kind="stable")[:, :2]
-    va = np.take_along_axis(fa, order, axis=1)
-    return np.linalg.norm(vertices[va[:, 0]] - vertices[va[:, 1]], axis=1)
-
-
 def peel_flaps(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -296,6 +290,7 @@ def peel_flaps(
     sliver_ratio: float = 0.1,
     min_cos: float = 0.5,
     edge_of_corner: np.ndarray | None = None,
+    pairs: np.ndarray | None = None,
 ) -> np.ndarray:
     """Remove strips of the other layer left along an open boundary by the cut.
 
@@ -309,7 +304,8 @@ def peel_flaps(
     end of the cover, whose three vertices all lie on the boundary curve.
 
     ``edge_of_corner`` gives each face side's edge id (``face_edges``'s, of
-    these faces or of a mesh they are a subset of) when the caller has it.
+    these faces or of a mesh they are a subset of) when the caller has it, and
+    ``pairs`` these faces' ``face_adjacency`` pairs.
 
     Returns
     -------
@@ -320,7 +316,8 @@ def peel_flaps(
         return keep
     # connectivity once; each pass only updates the kept-face mask
     eoc = face_edges(faces)[1] if edge_of_corner is None else edge_of_corner
-    pairs, _ = face_adjacency(faces, eoc)
+    if pairs is None:
+        pairs, _ = face_adjacency(faces, eoc)
     m = len(faces)
     adj = sparse.coo_matrix(
         (

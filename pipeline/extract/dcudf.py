@@ -243,8 +243,9 @@ def _cover_shrink_cut(
     else:
         fld = CallableField(field, lo=lo, h=h, device=dev)
     # the cover's connectivity, shared by the shrinking and the cut
-    edges, eoc, _ = face_edges(faces)
+    edges, eoc, edge_counts = face_edges(faces)
     pairs, edge_ids = face_adjacency(faces, eoc)
+    manifold = bool((edge_counts <= 2).all())
     shrunk: dict = {}
     state: dict = {}
     info: dict = {
@@ -275,9 +276,18 @@ def _cover_shrink_cut(
         info["shrink_iterations"] = shrunk.get("iterations")
         kept_mask = np.ones(len(faces), bool)
         if cut:
-            keep, rep = one_layer(x, faces, settings=cut_settings, adjacency=(pairs, edge_ids))
+            keep, rep = one_layer(
+                x, faces, settings=cut_settings, adjacency=(pairs, edge_ids), edges=edges
+            )
             rows = np.flatnonzero(keep)
-            rows = rows[peel_flaps(x, faces[rows], edge_of_corner=eoc[rows])]
+            rows = rows[
+                peel_flaps(
+                    x,
+                    faces[rows],
+                    edge_of_corner=eoc[rows],
+                    pairs=_sub_pairs(pairs, keep) if manifold else None,
+                )
+            ]
             kept_mask = np.zeros(len(faces), bool)
             kept_mask[rows] = True
             info.update(
@@ -300,6 +310,15 @@ def _cover_shrink_cut(
         info["resumed_from"] = state["iterations"]
     report(0.95)
     return x, faces[kept_mask], faces[~kept_mask], timings, cpu, info
+
+
+def _sub_pairs(pairs: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The adjacency pairs among the ``keep`` faces, renumbered to their rows:
+    the subset's own ``face_adjacency`` where every edge has at most two faces
+    (an edge with more gives consecutive pairs, which a subset would re-link)."""
+    both = keep[pairs[:, 0]] & keep[pairs[:, 1]]
+    new = np.cumsum(keep) - 1
+    return new[pairs[both]]
 
 
 def _kept_ok(kept: float) -> bool:
