@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -67,7 +68,12 @@ QUADRIC_FEATURE = 9  # index of the quadric-fit distance among them
 
 @torch.no_grad()
 def geometric_features(
-    qn: Tensor, pn: Tensor, *, weights: Tensor | None = None, local_sigma: float = 0.3
+    qn: Tensor,
+    pn: Tensor,
+    *,
+    weights: Tensor | None = None,
+    local_sigma: float = 0.3,
+    compiled: bool = True,
 ) -> Tensor:
     """Rotation-invariant fits of the patch, fed to the network as plain (detached) inputs.
 
@@ -93,15 +99,39 @@ def geometric_features(
     weights : (b, s) float, optional
         A weighted set (see :func:`normalise_patches`): every sum over the points
         counts each slot ``weights`` times.
+    compiled : bool
+        On a CPU (float32), compute them by :mod:`pipeline.udf.geo_kernels`
+        (one compiled loop over the patches, float64 inside: ~10x less time);
+        False runs the torch code below (the reference, any device).
 
     Returns
     -------
     (b, 12) float
     """
+    if compiled and pn.device.type == "cpu" and pn.dtype != torch.float64:
+        return _compiled_features(qn, pn, weights, local_sigma)
     with torch.autocast(pn.device.type, enabled=False):  # eigh and solve need fp32
         dt = torch.float64 if pn.dtype == torch.float64 else torch.float32
         m = None if weights is None else weights.to(dt)
         return _geometric_features(qn.to(dt), pn.to(dt), m, local_sigma)
+
+
+def _compiled_features(
+    qn: Tensor, pn: Tensor, weights: Tensor | None, local_sigma: float
+) -> Tensor:
+    """:func:`geometric_features` by :mod:`pipeline.udf.geo_kernels` (CPU, float64
+    inside, float32 out)."""
+    from pipeline.udf import geo_kernels
+
+    p = np.ascontiguousarray(pn.detach().float().numpy())
+    q = np.ascontiguousarray(qn.detach().float().numpy())
+    if weights is None:
+        m = np.ones(p.shape[:2], dtype=np.float32)
+        k = float(p.shape[1])
+    else:
+        m = np.ascontiguousarray(weights.detach().float().numpy())
+        k = float(m[:1].sum()) if len(m) else 1.0
+    return torch.from_numpy(geo_kernels.geometric_features(q, p, m, k, float(local_sigma)))
 
 
 def _geometric_features(qn: Tensor, pn: Tensor, m: Tensor | None, local_sigma: float) -> Tensor:

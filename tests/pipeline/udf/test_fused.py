@@ -24,7 +24,7 @@ def reference_udf(model: LocalUDFNet, q: torch.Tensor, p: torch.Tensor) -> torch
     h = relu(model.point2(h))
     h = relu(model.point3(h) + model.point3_global(h.amax(1))[:, None, :])
     g = h.amax(1)
-    geo = geometric_features(qn, pn)
+    geo = geometric_features(qn, pn, compiled=False)  # the torch reference
     t = relu(model.query2(relu(model.query1(torch.cat([qn, g, geo], -1)))))
     keys = model.att_k(h)  # (b, k, w): the unfolded keys
     scores = (keys @ model.att_q(t)[:, :, None])[..., 0] / math.sqrt(h.shape[-1])

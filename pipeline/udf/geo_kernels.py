@@ -1,0 +1,249 @@
+"""The network's geometric features (:func:`pipeline.udf.model.geometric_features`)
+as one compiled loop over the patches, for CPU inference.
+
+In torch the features are ~30 batched ops over (b, slots, 3) tensors plus two
+batched LAPACK ``eigh`` of 3x3 matrices and a batched 6x6 solve: a third of
+the UDF stage on a CPU (fandisk clean, one core: 2.0 of 6.3 s, ``eigh`` alone
+0.8 s; issue 15). Per patch they are a few thousand flops, so one loop that
+keeps a patch's sums in registers does them in a fraction of that. The 3x3
+eigenproblems are solved by cyclic Jacobi rotations and the 6x6 system by
+Cholesky, in float64; the torch code computes in float32, so values agree to
+float32 rounding except where an eigenvalue is degenerate (then any normal of
+the degenerate plane is as right as LAPACK's). The torch code stays the
+reference (``tests/pipeline/udf/test_geo_kernels.py`` compares both) and runs
+wherever gradients or another device are involved.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, inline="always")
+def _jacobi3(a: np.ndarray, vec: np.ndarray) -> None:
+    """Eigen-decompose the symmetric 3x3 ``a`` in place: eigenvalues on its
+    diagonal, eigenvectors in the columns of ``vec`` (unsorted)."""
+    for i in range(3):
+        for j in range(3):
+            vec[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(12):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+        if off <= 1e-30 * diag or off == 0.0:
+            return
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(3):  # A <- A J (columns p, q)
+                    akp, akq = a[k, p], a[k, q]
+                    a[k, p] = c * akp - s * akq
+                    a[k, q] = s * akp + c * akq
+                for k in range(3):  # A <- J^T A (rows p, q)
+                    apk, aqk = a[p, k], a[q, k]
+                    a[p, k] = c * apk - s * aqk
+                    a[q, k] = s * apk + c * aqk
+                for k in range(3):
+                    vkp, vkq = vec[k, p], vec[k, q]
+                    vec[k, p] = c * vkp - s * vkq
+                    vec[k, q] = s * vkp + c * vkq
+
+
+@numba.njit(cache=True, inline="always")
+def _sorted_eig(a: np.ndarray, vec: np.ndarray, lam: np.ndarray, order: np.ndarray) -> None:
+    """Eigenvalues of ``a`` ascending into ``lam`` and their column order into ``order``."""
+    _jacobi3(a, vec)
+    d0, d1, d2 = a[0, 0], a[1, 1], a[2, 2]
+    o0, o1, o2 = 0, 1, 2
+    if d0 > d1:
+        d0, d1, o0, o1 = d1, d0, o1, o0
+    if d1 > d2:
+        d1, d2, o1, o2 = d2, d1, o2, o1
+    if d0 > d1:
+        d0, d1, o0, o1 = d1, d0, o1, o0
+    lam[0], lam[1], lam[2] = d0, d1, d2
+    order[0], order[1], order[2] = o0, o1, o2
+
+
+@numba.njit(cache=True, nogil=True)
+def geometric_features(
+    qn: np.ndarray, pn: np.ndarray, m: np.ndarray, k_total: float, local_sigma: float
+) -> np.ndarray:
+    """(b, 12) float32 features of patches ``pn`` (b, s, 3) around ``qn`` (b, 3)
+    with slot weights ``m`` (b, s); ``k_total`` is the K the weights sum to."""
+    b, ns = pn.shape[0], pn.shape[1]
+    out = np.zeros((b, 12), dtype=np.float32)
+    eps = 1e-12
+    inv2s2 = 1.0 / (2.0 * local_sigma * local_sigma)
+    cov = np.empty((3, 3))
+    vec = np.empty((3, 3))
+    lam = np.empty(3)
+    order = np.empty(3, dtype=np.int64)
+    ata = np.empty((6, 6))
+    rhs = np.empty(6)
+    a6 = np.empty(6)
+    coef = np.empty(6)
+    gw = np.empty(ns)  # the Gaussian weights of one patch
+    for r in range(b):
+        q0, q1, q2 = float(qn[r, 0]), float(qn[r, 1]), float(qn[r, 2])
+        # centroid and covariance (weights count the copies)
+        c0 = c1 = c2 = 0.0
+        for i in range(ns):
+            w = float(m[r, i])
+            c0 += w * pn[r, i, 0]
+            c1 += w * pn[r, i, 1]
+            c2 += w * pn[r, i, 2]
+        c0 /= k_total
+        c1 /= k_total
+        c2 /= k_total
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] = 0.0
+        for i in range(ns):
+            w = float(m[r, i])
+            x0, x1, x2 = pn[r, i, 0] - c0, pn[r, i, 1] - c1, pn[r, i, 2] - c2
+            cov[0, 0] += w * x0 * x0
+            cov[0, 1] += w * x0 * x1
+            cov[0, 2] += w * x0 * x2
+            cov[1, 1] += w * x1 * x1
+            cov[1, 2] += w * x1 * x2
+            cov[2, 2] += w * x2 * x2
+        cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] /= k_total
+        _sorted_eig(cov, vec, lam, order)
+        n0, n1, n2 = vec[0, order[0]], vec[1, order[0]], vec[2, order[0]]
+        e10, e11, e12 = vec[0, order[1]], vec[1, order[1]], vec[2, order[1]]
+        e20, e21, e22 = vec[0, order[2]], vec[1, order[2]], vec[2, order[2]]
+        d0, d1, d2 = q0 - c0, q1 - c1, q2 - c2
+        hq = d0 * n0 + d1 * n1 + d2 * n2
+        t0, t1, t2 = d0 - hq * n0, d1 - hq * n1, d2 - hq * n2
+        tang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        l0, l1, l2 = max(lam[0], 0.0), max(lam[1], 0.0), max(lam[2], 0.0)
+        ls = l0 + l1 + l2 + eps
+        # Gaussian-weighted PCA around q
+        ws = 0.0
+        cw0 = cw1 = cw2 = 0.0
+        for i in range(ns):
+            e0, e1, e2 = pn[r, i, 0] - q0, pn[r, i, 1] - q1, pn[r, i, 2] - q2
+            w = math.exp(-(e0 * e0 + e1 * e1 + e2 * e2) * inv2s2) * m[r, i]
+            gw[i] = w
+            ws += w
+            cw0 += w * pn[r, i, 0]
+            cw1 += w * pn[r, i, 1]
+            cw2 += w * pn[r, i, 2]
+        ws += eps
+        cw0 /= ws
+        cw1 /= ws
+        cw2 /= ws
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] = 0.0
+        for i in range(ns):
+            w = gw[i]
+            x0, x1, x2 = pn[r, i, 0] - cw0, pn[r, i, 1] - cw1, pn[r, i, 2] - cw2
+            cov[0, 0] += w * x0 * x0
+            cov[0, 1] += w * x0 * x1
+            cov[0, 2] += w * x0 * x2
+            cov[1, 1] += w * x1 * x1
+            cov[1, 2] += w * x1 * x2
+            cov[2, 2] += w * x2 * x2
+        cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] /= ws
+        # the plane distance needs the weighted normal; a second vec buffer is
+        # not needed after the first frame was copied out above
+        _sorted_eig(cov, vec, lam, order)
+        nw0, nw1, nw2 = vec[0, order[0]], vec[1, order[0]], vec[2, order[0]]
+        planew = abs((q0 - cw0) * nw0 + (q1 - cw1) * nw1 + (q2 - cw2) * nw2)
+        w0, w1, w2 = max(lam[0], 0.0), max(lam[1], 0.0), max(lam[2], 0.0)
+        wsum = w0 + w1 + w2 + eps
+        # least-squares quadric height field h(u, v) in the first PCA frame
+        for i in range(6):
+            rhs[i] = 0.0
+            for j in range(6):
+                ata[i, j] = 1e-5 if i == j else 0.0
+        for i in range(ns):
+            w = float(m[r, i])
+            x0, x1, x2 = pn[r, i, 0] - c0, pn[r, i, 1] - c1, pn[r, i, 2] - c2
+            h = x0 * n0 + x1 * n1 + x2 * n2
+            v = x0 * e10 + x1 * e11 + x2 * e12
+            u = x0 * e20 + x1 * e21 + x2 * e22
+            a6[0], a6[1], a6[2], a6[3], a6[4], a6[5] = u * u, u * v, v * v, u, v, 1.0
+            for j in range(6):
+                wa = w * a6[j]
+                rhs[j] += wa * h
+                for kk in range(j, 6):
+                    ata[j, kk] += wa * a6[kk]
+        for j in range(6):
+            for kk in range(j):
+                ata[j, kk] = ata[kk, j]
+        # Cholesky solve (ata is SPD: a Gram matrix + 1e-5 I)
+        ok = True
+        for j in range(6):
+            s = ata[j, j]
+            for kk in range(j):
+                s -= ata[j, kk] * ata[j, kk]
+            if s <= 0.0:
+                ok = False
+                break
+            ata[j, j] = math.sqrt(s)
+            for i in range(j + 1, 6):
+                s = ata[i, j]
+                for kk in range(j):
+                    s -= ata[i, kk] * ata[j, kk]
+                ata[i, j] = s / ata[j, j]
+        for i in range(6):
+            coef[i] = 0.0
+        if ok:
+            for i in range(6):  # forward: L y = rhs
+                s = rhs[i]
+                for kk in range(i):
+                    s -= ata[i, kk] * coef[kk]
+                coef[i] = s / ata[i, i]
+            for i in range(5, -1, -1):  # back: L^T x = y
+                s = coef[i]
+                for kk in range(i + 1, 6):
+                    s -= ata[kk, i] * coef[kk]
+                coef[i] = s / ata[i, i]
+        resid = 0.0
+        for i in range(ns):
+            w = float(m[r, i])
+            x0, x1, x2 = pn[r, i, 0] - c0, pn[r, i, 1] - c1, pn[r, i, 2] - c2
+            h = x0 * n0 + x1 * n1 + x2 * n2
+            v = x0 * e10 + x1 * e11 + x2 * e12
+            u = x0 * e20 + x1 * e21 + x2 * e22
+            fit = coef[0] * u * u + coef[1] * u * v + coef[2] * v * v
+            fit += coef[3] * u + coef[4] * v + coef[5]
+            resid += abs(fit - h) * w
+        resid /= k_total
+        hq_l = hq
+        vq = d0 * e10 + d1 * e11 + d2 * e12
+        uq = d0 * e20 + d1 * e21 + d2 * e22
+        ca, cb, cc, cd, ce, cf = coef[0], coef[1], coef[2], coef[3], coef[4], coef[5]
+        f = ca * uq * uq + cb * uq * vq + cc * vq * vq + cd * uq + ce * vq + cf
+        fu = 2 * ca * uq + cb * vq + cd
+        fv = cb * uq + 2 * cc * vq + ce
+        quad = abs(hq_l - f) / math.sqrt(1 + fu * fu + fv * fv)
+        vals = (
+            abs(hq), tang, l0 / ls, l1 / ls, l2 / ls, planew,
+            w0 / wsum, w1 / wsum, w2 / wsum, quad, resid, ws / k_total,
+        )  # fmt: skip
+        for j in range(12):
+            x = vals[j]
+            if math.isnan(x):
+                x = 0.0
+            elif math.isinf(x):
+                x = 10.0 if x > 0 else 0.0
+            out[r, j] = x
+    return out
