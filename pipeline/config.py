@@ -218,6 +218,12 @@ class SamplingConfig:
         "value is below this many voxels (the field the extractor moves through; 0: off, "
         "the paper's fill only)",
     )
+    near_pass_sites: str = _opt(
+        "all",
+        "which filled sites the near-zero pass evaluates: all (below refine_near), or "
+        "edges (only the edge midpoints among them; face and cell centres are filled "
+        "again from them: fewer evaluations)",
+    )
     refine_near_always: bool = _opt(
         False,
         "run the near-zero pass (refine_near) on every cloud, not only on noisy or sparse ones",
@@ -260,6 +266,8 @@ class SamplingConfig:
         if isinstance(rn, bool) or not isinstance(rn, int | float) or not 0 <= rn < math.inf:
             _fail("refine_near", rn, "a finite number >= 0 (0: off)")
         object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
+        if self.near_pass_sites not in ("all", "edges"):
+            _fail("near_pass_sites", self.near_pass_sites, "all or edges")
         if not isinstance(self.refine_near_always, bool):
             _fail("refine_near_always", self.refine_near_always, "true or false")
         if isinstance(self.scale_k, bool) or not isinstance(self.scale_k, int) or self.scale_k < 0:

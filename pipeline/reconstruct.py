@@ -255,11 +255,22 @@ def _evaluate_near_zero(
     flat = udf.reshape(-1)
     evaluated = np.zeros(flat.size, dtype=bool)
     evaluated[ev.sites] = True
-    near = np.flatnonzero((flat < cfg.sampling.refine_near * grid.h) & ~evaluated)
+    near_mask = (flat < cfg.sampling.refine_near * grid.h) & ~evaluated
+    edges_only = cfg.sampling.near_pass_sites == "edges"
+    if edges_only:  # the edge midpoints only; faces and cells re-filled from them
+        odd = _odd_count(udf.shape).reshape(-1)
+        near_mask &= odd == 1
+    near = np.flatnonzero(near_mask)
     if len(near) == 0:
         return ev, 0
     second = evaluate(near_zero_plan(tree, grid, cfg, plan, near))
     flat[second.sites] = second.values
+    if edges_only:
+        evaluated[second.sites] = True
+        # the face and cell centres that were filled are filled again from the
+        # edges' new values (the coarse sites and the filled edges keep theirs)
+        known = evaluated | ((odd <= 1) & (flat < FAR))
+        fill_grid(udf, known.reshape(udf.shape), rule=cfg.fill.fill.value, spacing=grid.h)
     both = _Evaluated(
         np.concatenate([ev.sites, second.sites]),
         np.concatenate([ev.values, second.values]),
@@ -268,6 +279,12 @@ def _evaluate_near_zero(
         ev.point_slots + second.point_slots,
     )
     return both, int(len(second.sites))
+
+
+def _odd_count(shape: tuple[int, int, int]) -> np.ndarray:
+    """How many of each site's indices are odd (0: coarse, 1: edge, 2: face, 3: cell)."""
+    i, j, k = (np.arange(n, dtype=np.uint8) & 1 for n in shape)
+    return i[:, None, None] + j[None, :, None] + k[None, None, :]
 
 
 @dataclass

@@ -21,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .eig3 import eigh3
+
 __all__ = ["snap_to_points"]
 
 #: Points per local plane fit.
@@ -76,7 +78,7 @@ def snap_to_points(
         c = np.einsum("mk,mki->mi", w, nb)
         r = nb - c[:, None, :]
         cov = np.einsum("mk,mki,mkj->mij", w, r, r)
-        lam, vec = np.linalg.eigh(cov)
+        lam, vec = eigh3(np.ascontiguousarray(cov))  # compiled: LAPACK paid a call per vertex
         n = vec[:, :, 0]
         variation = lam[:, 0] / np.maximum(lam.sum(axis=1), 1e-300)
         shift = np.einsum("mi,mi->m", c - q, n)

@@ -21,56 +21,7 @@ import math
 import numba
 import numpy as np
 
-
-@numba.njit(cache=True, inline="always")
-def _jacobi3(a: np.ndarray, vec: np.ndarray) -> None:
-    """Eigen-decompose the symmetric 3x3 ``a`` in place: eigenvalues on its
-    diagonal, eigenvectors in the columns of ``vec`` (unsorted)."""
-    for i in range(3):
-        for j in range(3):
-            vec[i, j] = 1.0 if i == j else 0.0
-    for _sweep in range(12):
-        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
-        diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
-        if off <= 1e-30 * diag or off == 0.0:
-            return
-        for p in range(2):
-            for q in range(p + 1, 3):
-                apq = a[p, q]
-                if apq == 0.0:
-                    continue
-                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
-                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                for k in range(3):  # A <- A J (columns p, q)
-                    akp, akq = a[k, p], a[k, q]
-                    a[k, p] = c * akp - s * akq
-                    a[k, q] = s * akp + c * akq
-                for k in range(3):  # A <- J^T A (rows p, q)
-                    apk, aqk = a[p, k], a[q, k]
-                    a[p, k] = c * apk - s * aqk
-                    a[q, k] = s * apk + c * aqk
-                for k in range(3):
-                    vkp, vkq = vec[k, p], vec[k, q]
-                    vec[k, p] = c * vkp - s * vkq
-                    vec[k, q] = s * vkp + c * vkq
-
-
-@numba.njit(cache=True, inline="always")
-def _sorted_eig(a: np.ndarray, vec: np.ndarray, lam: np.ndarray, order: np.ndarray) -> None:
-    """Eigenvalues of ``a`` ascending into ``lam`` and their column order into ``order``."""
-    _jacobi3(a, vec)
-    d0, d1, d2 = a[0, 0], a[1, 1], a[2, 2]
-    o0, o1, o2 = 0, 1, 2
-    if d0 > d1:
-        d0, d1, o0, o1 = d1, d0, o1, o0
-    if d1 > d2:
-        d1, d2, o1, o2 = d2, d1, o2, o1
-    if d0 > d1:
-        d0, d1, o0, o1 = d1, d0, o1, o0
-    lam[0], lam[1], lam[2] = d0, d1, d2
-    order[0], order[1], order[2] = o0, o1, o2
+from pipeline.eig3 import sorted_eig as _sorted_eig
 
 
 @numba.njit(cache=True, nogil=True)
