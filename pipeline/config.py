@@ -391,6 +391,11 @@ class ExtractConfig:
         None, "iso-value in grid spacings (None: 1.2 h, retried at 1.6/2.0 h when the cut fails)"
     )
     cut: bool = _opt(True, "min-cut the double cover to one layer (open surfaces)")
+    whole_imbalance: float | None = _opt(
+        None,
+        "keep both layers of a sausage whose best cut is still this unbalanced (a tube a "
+        "few voxels across: a double wall instead of a torn part; None: take the best cut)",
+    )
     trim: float | None = _opt(
         1.5,
         "remove faces farther than this many max(spacing, voxel) from every input point: gaps "
@@ -409,6 +414,11 @@ class ExtractConfig:
     )
 
     def __post_init__(self) -> None:
+        wi = self.whole_imbalance
+        if wi is not None and (
+            isinstance(wi, bool) or not isinstance(wi, int | float) or not 0 < wi <= 1
+        ):
+            _fail("whole_imbalance", wi, "a number in (0, 1] or null")
         sm = self.smooth
         if isinstance(sm, bool) or not isinstance(sm, int | float) or not 0 <= sm < math.inf:
             _fail("smooth", sm, "a finite number >= 0")

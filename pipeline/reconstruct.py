@@ -98,11 +98,14 @@ def _load_predictor(weights: str | None, device: str) -> Any:
     return load_predictor(weights, device=device)
 
 
-def _extract(udf: np.ndarray, bounds: np.ndarray, **kwargs: Any) -> Any:
+def _extract(
+    udf: np.ndarray, bounds: np.ndarray, *, whole_imbalance: float | None = None, **kwargs: Any
+) -> Any:
     """Indirection to the extractor (imported lazily: it pulls in torch code)."""
-    from .extract import extract_mesh
+    from .extract import CutSettings, extract_mesh
 
-    return extract_mesh(udf, bounds, **kwargs)
+    cut = CutSettings(whole_imbalance=whole_imbalance)
+    return extract_mesh(udf, bounds, cut_settings=cut, **kwargs)
 
 
 class _Progress:
@@ -371,6 +374,7 @@ def _mesh_on_grid(
             grid.bounds,
             iso=cfg.extract.iso,
             cut=cfg.extract.cut,
+            whole_imbalance=cfg.extract.whole_imbalance,
             device=cfg.runtime.device,
             progress=prog.stage("extract"),
             support=norm.points,  # parts the data holds are kept (thin poles, wires)

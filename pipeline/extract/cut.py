@@ -35,6 +35,13 @@ class CutSettings:
     max_imbalance: float = 0.15
     retries: int = 4
     seed: int = 0
+    #: a sausage (holding at most half the cover) whose best cut is still this
+    #: unbalanced was not two layers the cut could separate (a tube a few voxels
+    #: across, whose inner layer the shrink collapsed onto the outer): both are
+    #: kept, a double wall on the data instead of a part torn in two (None, the
+    #: default: always take the best cut; 0.4 keeps the thin-pole test's pole
+    #: whole with ``losf_lidar3.pt``, docs/udf.md)
+    whole_imbalance: float | None = None
 
 
 @dataclass
@@ -48,6 +55,7 @@ class CutReport:
     imbalance: list[float] = field(default_factory=list)
     retries: int = 0
     restored: int = 0
+    whole: int = 0  #: sausages kept whole (see ``CutSettings.whole_imbalance``)
 
 
 def one_layer(
@@ -154,6 +162,12 @@ def one_layer(
         )
         rep.imbalance.append(imb)
         rep.retries += tries
+        # a part, not the surface: a failed cut of most of the cover is the iso
+        # retries' business (dcudf), which a kept-whole cover would hide
+        part = len(fidx) <= 0.5 * nf
+        if s.whole_imbalance is not None and imb >= s.whole_imbalance and part:
+            side = np.ones(len(fidx), dtype=bool)
+            rep.whole += 1
         keep[fidx[side]] = True
     # a dropped shell's faces whose twin did not survive (its twin component was
     # cut there, or it has none) are the only cover of that part: restore them

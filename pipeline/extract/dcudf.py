@@ -298,6 +298,7 @@ def _cover_shrink_cut(
                 cut_imbalance=[round(v_, 4) for v_ in rep.imbalance],
                 cut_retries=rep.retries,
                 restored_faces=rep.restored,
+                sausages_kept_whole=rep.whole,
             )
         timings["cut"] += time.perf_counter() - t0
         cpu["cut"] += time.process_time() - c0

@@ -56,7 +56,7 @@ def test_ring_pattern_ground_is_meshed_whole():
     assert m["coverage@2"] >= 0.95, m
 
 
-def test_thin_pole_two_spacings_across_survives_as_one_component():
+def _pole_scene() -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(2)
     s = 0.05
     g = np.arange(-1.5, 1.5, s)
@@ -67,11 +67,33 @@ def test_thin_pole_two_spacings_across_survives_as_one_component():
     t = np.linspace(0, 2 * np.pi, 7, endpoint=False)
     tz, zz = np.meshgrid(t, z)
     pole = np.c_[radius * np.cos(tz.ravel()), radius * np.sin(tz.ravel()), zz.ravel()]
-    pts = np.r_[ground, pole]
-    res, m = _run(pts)
+    return np.r_[ground, pole], pole
+
+
+def _pole_pieces(res, pts: np.ndarray, pole: np.ndarray) -> int:
     mesh = trimesh.Trimesh(res.vertices, res.faces, process=False)
     _, d, _ = trimesh.proximity.closest_point(mesh, pole)
     assert np.mean(d <= 2 * scan_spacing(pts)) >= 0.9  # the pole is there
-    # its faces above the ground are one piece
+    # the pieces of its faces above the ground
     up = mesh.submesh([np.flatnonzero(mesh.triangles_center[:, 2] > 0.3)], append=True)
-    assert len(up.split(only_watertight=False)) == 1
+    return len(up.split(only_watertight=False))
+
+
+def test_thin_pole_two_spacings_across_survives_as_one_component():
+    pts, pole = _pole_scene()
+    res, _ = _run(pts)
+    assert _pole_pieces(res, pts, pole) == 1
+
+
+def test_whole_imbalance_keeps_the_lidar_weights_pole_in_one_piece():
+    """With ``losf_lidar3.pt`` the pole's min-cut is badly unbalanced (0.48) and
+    the restore of supported faces leaves it in two pieces; keeping a sausage
+    whose best cut is that unbalanced whole (``whole_imbalance``) joins them."""
+    pts, pole = _pole_scene()
+    w = "pipeline/udf/weights/losf_lidar3.pt"
+    pieces = {}
+    for wi in (None, 0.4):
+        cfg = ReconstructConfig.from_flat(CFG.to_flat(), weights=w, whole_imbalance=wi)
+        res = reconstruct(PointCloud.from_array(pts), cfg)
+        pieces[wi] = _pole_pieces(res, pts, pole)
+    assert pieces == {None: 2, 0.4: 1}
