@@ -24,6 +24,19 @@ import numba
 import numpy as np
 
 
+@numba.njit(cache=True, inline="always")
+def _neighbour_mean(a: np.ndarray, v: int, indptr, indices, nweights) -> tuple:
+    """Row ``v`` of N a, N the neighbour-mean CSR matrix (float32 sums)."""
+    s0 = s1 = s2 = np.float32(0.0)
+    for e in range(indptr[v], indptr[v + 1]):
+        u = indices[e]
+        w = nweights[e]
+        s0 += w * a[u, 0]
+        s1 += w * a[u, 1]
+        s2 += w * a[u, 2]
+    return s0, s1, s2
+
+
 @numba.njit(cache=True, fastmath=False, nogil=True)
 def gradient_pass(
     x: np.ndarray,
@@ -83,13 +96,7 @@ def gradient_pass(
         g[v, 0] = a1 - a0
         g[v, 1] = ay0 + tx * (ay1 - ay0)
         g[v, 2] = az0 + tx * (az1 - az0)
-        m0 = m1 = m2 = np.float32(0.0)
-        for e in range(indptr[v], indptr[v + 1]):
-            u = indices[e]
-            w = nweights[e]
-            m0 += w * x[u, 0]
-            m1 += w * x[u, 1]
-            m2 += w * x[u, 2]
+        m0, m1, m2 = _neighbour_mean(x, v, indptr, indices, nweights)
         w = lap_w[v]
         y[v, 0] = w * (x[v, 0] - m0)
         y[v, 1] = w * (x[v, 1] - m1)
@@ -123,13 +130,7 @@ def adam_pass(
     l2 = np.float32(lap2)
     far = 0
     for v in range(x.shape[0]):
-        n0 = n1 = n2 = np.float32(0.0)
-        for e in range(indptr[v], indptr[v + 1]):
-            u = indices[e]
-            w = nweights[e]
-            n0 += w * y[u, 0]
-            n1 += w * y[u, 1]
-            n2 += w * y[u, 2]
+        n0, n1, n2 = _neighbour_mean(y, v, indptr, indices, nweights)
         G0 = g[v, 0] + l2 * (y[v, 0] - n0)
         G1 = g[v, 1] + l2 * (y[v, 1] - n1)
         G2 = g[v, 2] + l2 * (y[v, 2] - n2)

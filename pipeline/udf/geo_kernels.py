@@ -24,6 +24,29 @@ import numpy as np
 from pipeline.eig3 import sorted_eig as _sorted_eig
 
 
+@numba.njit(cache=True, inline="always")
+def _weighted_cov(
+    p: np.ndarray, w: np.ndarray, ns: int, c0: float, c1: float, c2: float, total: float, cov
+) -> None:
+    """cov = sum_i w_i (p_i - c)(p_i - c)^T / total over the first ``ns`` slots."""
+    for i in range(3):
+        for j in range(3):
+            cov[i, j] = 0.0
+    for i in range(ns):
+        wi = float(w[i])
+        x0, x1, x2 = p[i, 0] - c0, p[i, 1] - c1, p[i, 2] - c2
+        cov[0, 0] += wi * x0 * x0
+        cov[0, 1] += wi * x0 * x1
+        cov[0, 2] += wi * x0 * x2
+        cov[1, 1] += wi * x1 * x1
+        cov[1, 2] += wi * x1 * x2
+        cov[2, 2] += wi * x2 * x2
+    cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
+    for i in range(3):
+        for j in range(3):
+            cov[i, j] /= total
+
+
 @numba.njit(cache=True, nogil=True)
 def geometric_features(
     qn: np.ndarray, pn: np.ndarray, m: np.ndarray, k_total: float, local_sigma: float
@@ -43,6 +66,7 @@ def geometric_features(
     a6 = np.empty(6)
     coef = np.empty(6)
     gw = np.empty(ns)  # the Gaussian weights of one patch
+    hvu = np.empty((ns, 3))  # its points in the PCA frame (height, v, u)
     for r in range(b):
         q0, q1, q2 = float(qn[r, 0]), float(qn[r, 1]), float(qn[r, 2])
         # centroid and covariance (weights count the copies)
@@ -55,22 +79,7 @@ def geometric_features(
         c0 /= k_total
         c1 /= k_total
         c2 /= k_total
-        for i in range(3):
-            for j in range(3):
-                cov[i, j] = 0.0
-        for i in range(ns):
-            w = float(m[r, i])
-            x0, x1, x2 = pn[r, i, 0] - c0, pn[r, i, 1] - c1, pn[r, i, 2] - c2
-            cov[0, 0] += w * x0 * x0
-            cov[0, 1] += w * x0 * x1
-            cov[0, 2] += w * x0 * x2
-            cov[1, 1] += w * x1 * x1
-            cov[1, 2] += w * x1 * x2
-            cov[2, 2] += w * x2 * x2
-        cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
-        for i in range(3):
-            for j in range(3):
-                cov[i, j] /= k_total
+        _weighted_cov(pn[r], m[r], ns, c0, c1, c2, k_total, cov)
         _sorted_eig(cov, vec, lam, order)
         n0, n1, n2 = vec[0, order[0]], vec[1, order[0]], vec[2, order[0]]
         e10, e11, e12 = vec[0, order[1]], vec[1, order[1]], vec[2, order[1]]
@@ -96,24 +105,8 @@ def geometric_features(
         cw0 /= ws
         cw1 /= ws
         cw2 /= ws
-        for i in range(3):
-            for j in range(3):
-                cov[i, j] = 0.0
-        for i in range(ns):
-            w = gw[i]
-            x0, x1, x2 = pn[r, i, 0] - cw0, pn[r, i, 1] - cw1, pn[r, i, 2] - cw2
-            cov[0, 0] += w * x0 * x0
-            cov[0, 1] += w * x0 * x1
-            cov[0, 2] += w * x0 * x2
-            cov[1, 1] += w * x1 * x1
-            cov[1, 2] += w * x1 * x2
-            cov[2, 2] += w * x2 * x2
-        cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
-        for i in range(3):
-            for j in range(3):
-                cov[i, j] /= ws
-        # the plane distance needs the weighted normal; a second vec buffer is
-        # not needed after the first frame was copied out above
+        _weighted_cov(pn[r], gw, ns, cw0, cw1, cw2, ws, cov)
+        # the first frame was copied out above: vec is free for the weighted one
         _sorted_eig(cov, vec, lam, order)
         nw0, nw1, nw2 = vec[0, order[0]], vec[1, order[0]], vec[2, order[0]]
         planew = abs((q0 - cw0) * nw0 + (q1 - cw1) * nw1 + (q2 - cw2) * nw2)
@@ -130,6 +123,7 @@ def geometric_features(
             h = x0 * n0 + x1 * n1 + x2 * n2
             v = x0 * e10 + x1 * e11 + x2 * e12
             u = x0 * e20 + x1 * e21 + x2 * e22
+            hvu[i, 0], hvu[i, 1], hvu[i, 2] = h, v, u  # the residual loop reuses them
             a6[0], a6[1], a6[2], a6[3], a6[4], a6[5] = u * u, u * v, v * v, u, v, 1.0
             for j in range(6):
                 wa = w * a6[j]
@@ -170,10 +164,7 @@ def geometric_features(
         resid = 0.0
         for i in range(ns):
             w = float(m[r, i])
-            x0, x1, x2 = pn[r, i, 0] - c0, pn[r, i, 1] - c1, pn[r, i, 2] - c2
-            h = x0 * n0 + x1 * n1 + x2 * n2
-            v = x0 * e10 + x1 * e11 + x2 * e12
-            u = x0 * e20 + x1 * e21 + x2 * e22
+            h, v, u = hvu[i, 0], hvu[i, 1], hvu[i, 2]
             fit = coef[0] * u * u + coef[1] * u * v + coef[2] * v * v
             fit += coef[3] * u + coef[4] * v + coef[5]
             resid += abs(fit - h) * w
