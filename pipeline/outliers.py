@@ -30,6 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .curvature import surface_variation
+from .eig3 import eigh3
 
 __all__ = ["OutlierResult", "find_outliers"]
 
@@ -176,7 +177,7 @@ def _off_plane(p: np.ndarray, idx: np.ndarray, ratio: float, planarity: float) -
         q = p[idx[s : s + _CHUNK]]
         c = q.mean(axis=1)
         x = q - c[:, None]
-        w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", x, x) / q.shape[1])
+        w, v = eigh3(np.einsum("nki,nkj->nij", x, x) / q.shape[1])
         w = np.maximum(w, 0.0)
         res = np.abs(np.einsum("ni,ni->n", p[s : s + _CHUNK] - c, v[:, :, 0]))
         plane = w[:, 1] >= planarity * w[:, 0]

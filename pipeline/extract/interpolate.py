@@ -60,7 +60,7 @@ class GridField:
         #: shrink (:mod:`pipeline.extract.shrink_kernels`), which clamps as ``linear``
         self.table = padded
         self.pad = _PAD
-        self.origin_index = np.asarray(origin, dtype=np.float32)
+        self.origin_index = np.asarray(origin, dtype=np.float64)
         # linear: |d| itself; cubic: B-spline coefficients of d^2 (interpolating)
         self._lin = torch.as_tensor(padded.ravel(), device=device)
         sq = padded * padded

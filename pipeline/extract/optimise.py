@@ -244,8 +244,7 @@ def shrink_cover(
     if s.projections and _compiled_projection(field, s, x):
         from pipeline.extract import shrink_kernels as K
 
-        K.project(x.numpy(), field.table_sq, field.origin_index.astype(np.float64),
-                  float(field.pad), s.projections)  # fmt: skip
+        K.project(x.numpy(), field.table_sq, field.origin_index, float(field.pad), s.projections)
     else:
         for _ in range(s.projections):
             u, g = field.cubic(x, slot="vertices")
@@ -311,7 +310,7 @@ def _compiled_first_phase(field: Field, s: ShrinkSchedule, x: torch.Tensor):
         return None
     from pipeline.extract import shrink_kernels as K
 
-    origin = field.origin_index.astype(np.float64)
+    origin = field.origin_index
     pad = float(field.pad)
 
     def run(x, m1, m2, w, nb, first, step, converge, progress, total) -> int:

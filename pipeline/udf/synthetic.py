@@ -113,6 +113,11 @@ class SyntheticConfig:
     heavy_noise_bases: tuple[str, ...] = SHEET_FAMILIES
     scan: dict[str, Any] = field(default_factory=lambda: dict(SCAN_DEFAULTS))  # scanned families
 
+    def __post_init__(self) -> None:
+        unknown = set(self.heavy_noise_bases) - set(SHEET_FAMILIES)
+        if unknown:
+            raise ValueError(f"heavy_noise_bases: {sorted(unknown)} are not sheet families")
+
 
 @dataclass
 class PatchSet:

@@ -17,7 +17,7 @@ from ..device import resolve_device
 from .checkpoint import load_weights, save_weights
 from .config import TrainConfig
 from .model import LocalUDFNet, count_params, flops_per_query, normalise_patches
-from .synthetic import SHEET_FAMILIES, PatchSet, SyntheticConfig, generate
+from .synthetic import PatchSet, SyntheticConfig, generate
 
 
 def random_rotations(n: int, generator: torch.Generator) -> torch.Tensor:
@@ -287,7 +287,4 @@ def synthetic_from_dict(d: dict[str, Any] | None) -> SyntheticConfig:
     for key in ("n_in", "heavy_noise", "heavy_noise_bases"):
         if key in d:
             d[key] = tuple(d[key])
-    unknown = set(d.get("heavy_noise_bases", ())) - set(SHEET_FAMILIES)
-    if unknown:
-        raise ValueError(f"heavy_noise_bases: {sorted(unknown)} are not sheet families")
     return replace(SyntheticConfig(), **d)

@@ -107,18 +107,25 @@ def _as_multiset(rows: np.ndarray) -> np.ndarray:
     return np.sort(np.ascontiguousarray(rows, dtype=np.float32).view("V12").ravel())
 
 
+def _set_scene(*, seed: int, n_queries: int):
+    """A noisy sheet, queries around it (the first out of reach), their lists,
+    mixed radii (short, mid and > K-point lists) and padding rules."""
+    rng = np.random.default_rng(seed)
+    pts = np.c_[rng.uniform(-0.5, 0.5, (6000, 2)), 0.01 * rng.normal(size=6000)]
+    q = np.c_[rng.uniform(-0.6, 0.6, (n_queries, 2)), rng.uniform(-0.05, 0.05, n_queries)]
+    q[0] = [5.0, 5.0, 5.0]  # nothing in reach
+    nb = gather_neighbours(cKDTree(pts), q, radius=0.08, k=256)
+    radius = rng.choice([0.01, 0.03, 0.08], len(q))
+    dup = rng.random(len(q)) < 0.5
+    return pts, q, nb, radius, dup
+
+
 def test_sets_expand_to_the_k_slot_patches():
     """build_sets is build_patches as weighted sets: every row expands (each slot
     repeated by its weight) to the same multiset of points, for centroid padding,
     duplication, lists longer than K (with the run's rng and with site keys) and
     an empty list; weights sum to K and the trailing slots copy slot 0 at weight 0."""
-    rng = np.random.default_rng(3)
-    pts = np.c_[rng.uniform(-0.5, 0.5, (6000, 2)), 0.01 * rng.normal(size=6000)]
-    q = np.c_[rng.uniform(-0.6, 0.6, (400, 2)), rng.uniform(-0.05, 0.05, 400)]
-    q[0] = [5.0, 5.0, 5.0]  # nothing in reach
-    nb = gather_neighbours(cKDTree(pts), q, radius=0.08, k=256)
-    radius = rng.choice([0.01, 0.03, 0.08], len(q))
-    dup = rng.random(len(q)) < 0.5
+    pts, q, nb, radius, dup = _set_scene(seed=3, n_queries=400)
     for keys in (None, np.arange(len(q), dtype=np.uint64)):
         p, c1 = build_patches(pts, nb, radius, k=128, duplicate=dup, site_keys=keys)
         s, w, c2 = build_sets(pts, nb, radius, k=128, duplicate=dup, site_keys=keys)
@@ -149,13 +156,7 @@ def test_size_groups_partition_rows_by_set_width():
 def test_grouped_sets_are_the_sets_of_their_rows():
     """grouped_sets: every query with a point in exactly one group, each group as
     wide as its widest set, each row the build_sets row cut to that width."""
-    rng = np.random.default_rng(4)
-    pts = np.c_[rng.uniform(-0.5, 0.5, (6000, 2)), 0.01 * rng.normal(size=6000)]
-    q = np.c_[rng.uniform(-0.6, 0.6, (300, 2)), rng.uniform(-0.05, 0.05, 300)]
-    q[0] = [5.0, 5.0, 5.0]  # nothing in reach
-    nb = gather_neighbours(cKDTree(pts), q, radius=0.08, k=256)
-    radius = rng.choice([0.01, 0.03, 0.08], len(q))
-    dup = rng.random(len(q)) < 0.5
+    pts, q, nb, radius, dup = _set_scene(seed=4, n_queries=300)
     keys = np.arange(len(q), dtype=np.uint64)
     s, w, counts = build_sets(pts, nb, radius, k=128, duplicate=dup, site_keys=keys)
     seen = []
