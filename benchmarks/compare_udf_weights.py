@@ -2,7 +2,8 @@
 
 Every family of :data:`pipeline.udf.synthetic.FAMILIES` (the four sheet families
 clean, the LiDAR-like ones with their own range noise, no outliers) plus
-``noisy`` (smooth and sharp, sigma 0.05-0.1 r), from ``heldout_config``, at a
+``noisy`` (smooth and sharp, sigma 0.05-0.1 r) and ``wide_gap`` (two sheets 1-2 r
+apart), from ``heldout_config``, at a
 seed never used in training. MAE in units of r, beside the plane and quadric fits;
 ``change`` is new / old - 1.
 
@@ -21,9 +22,9 @@ import torch
 from pipeline.udf import load_predictor
 from pipeline.udf.baseline import plane_udf, quadric_udf
 from pipeline.udf.checkpoint import DEFAULT_WEIGHTS
-from pipeline.udf.synthetic import FAMILIES, generate, heldout_config
+from pipeline.udf.synthetic import HELDOUT_FAMILIES, generate, heldout_config
 
-TABLE_FAMILIES = (*FAMILIES, "noisy")
+TABLE_FAMILIES = HELDOUT_FAMILIES
 
 
 def heldout(n: int, seed: int) -> dict:

@@ -58,6 +58,8 @@ SHEET_FAMILIES: tuple[str, ...] = ("smooth", "sharp", "boundary", "two_sheet")
 #: scanned (ray-cast) scenes, and the sheet families under heavy noise
 LIDAR_FAMILIES: tuple[str, ...] = ("scan_lines", "thin", "ground_object", "noisy_sheets")
 FAMILIES: tuple[str, ...] = SHEET_FAMILIES + LIDAR_FAMILIES
+#: the held-out test sets (:func:`heldout_config`): every family and two harder variants
+HELDOUT_FAMILIES: tuple[str, ...] = (*FAMILIES, "noisy", "wide_gap")
 #: the training mixture of ``weights/losf_lidar.config.json``: the old families at 65 %, the new at 35 %
 LIDAR_MIX: dict[str, float] = {
     "smooth": 0.195,
@@ -111,12 +113,20 @@ class SyntheticConfig:
     # sheets closer than the noise teaches the field to merge them (``two_sheet`` lost
     # 2.4 % in the lidar2 fine-tune), so a run may leave ``two_sheet`` out
     heavy_noise_bases: tuple[str, ...] = SHEET_FAMILIES
+    # ``two_sheet``'s parallel gap ~ log-U(lo, hi) r. Sheets farther apart than r put
+    # two partial discs in a mid-plane query's patch; without them in training the
+    # heavy-noise family taught the field to read that as one thick noisy sheet
+    # (losf_lidar3 closed a sparse 1.5 r thin plate, docs/udf.md)
+    two_sheet_gap: tuple[float, float] = (0.1, 1.0)
     scan: dict[str, Any] = field(default_factory=lambda: dict(SCAN_DEFAULTS))  # scanned families
 
     def __post_init__(self) -> None:
         unknown = set(self.heavy_noise_bases) - set(SHEET_FAMILIES)
         if unknown:
             raise ValueError(f"heavy_noise_bases: {sorted(unknown)} are not sheet families")
+        lo, hi = self.two_sheet_gap
+        if not 0.0 < lo <= hi <= 3.0:
+            raise ValueError(f"two_sheet_gap: need 0 < lo <= hi <= 3 (units of r), got {lo}, {hi}")
 
 
 @dataclass
@@ -361,7 +371,7 @@ def _make_sheets(
         rot = np.broadcast_to(np.eye(3), (n, 2, 3, 3)).copy()
         shift = np.zeros((n, 2, 3))
         crossing = rng.random(n) < 0.4
-        gap = r * np.exp(rng.uniform(np.log(0.1), np.log(1.0), n))
+        gap = r * np.exp(rng.uniform(*np.log(cfg.two_sheet_gap), n))
         theta = np.radians(rng.uniform(15, 90, n))
         tilt = np.radians(rng.uniform(0, 8, n))  # parallel sheets: nearly
         a = np.where(crossing, theta, tilt)
@@ -624,9 +634,11 @@ def _empty(k: int) -> PatchSet:
 
 
 def heldout_config(family: str) -> tuple[str, SyntheticConfig]:
-    """The fixed held-out set of a test family: any of :data:`FAMILIES`, and ``noisy``.
+    """The fixed held-out set of a test family: any of :data:`HELDOUT_FAMILIES`.
 
-    ``noisy`` = smooth and sharp surfaces with noise sigma in [0.05, 0.1] r; the
+    ``noisy`` = smooth and sharp surfaces with noise sigma in [0.05, 0.1] r;
+    ``wide_gap`` = ``two_sheet`` with parallel gaps of 1-2 r (a thin plate at a
+    patch radius below its thickness: the field must not close it); the
     sheet families are noise- and outlier-free so that each isolates its geometry;
     the LiDAR families keep their own range noise (and ``noisy_sheets`` its heavy
     noise), without outliers.
@@ -641,8 +653,10 @@ def heldout_config(family: str) -> tuple[str, SyntheticConfig]:
             families={"smooth": 0.5, "sharp": 0.5},
         )
         return "", cfg
+    if family == "wide_gap":
+        return "two_sheet", replace(clean, two_sheet_gap=(1.0, 2.0))
     if family not in FAMILIES:
-        raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES + ('noisy',)}")
+        raise ValueError(f"unknown family {family!r}; allowed: {HELDOUT_FAMILIES}")
     return family, clean
 
 

@@ -284,7 +284,7 @@ def synthetic_from_dict(d: dict[str, Any] | None) -> SyntheticConfig:
     if not d:
         return SyntheticConfig()
     d = dict(d)
-    for key in ("n_in", "heavy_noise", "heavy_noise_bases"):
+    for key in ("n_in", "heavy_noise", "heavy_noise_bases", "two_sheet_gap"):
         if key in d:
             d[key] = tuple(d[key])
     return replace(SyntheticConfig(), **d)

@@ -307,3 +307,26 @@ def test_lidar_mix_keeps_the_old_families():
     assert d.patches.shape == (400, K, 3)
     heavy = d.family == S.FAMILIES.index("noisy_sheets")
     assert np.all((d.noise[heavy] >= 0.1) & (d.noise[heavy] <= 0.35))
+
+
+def test_two_sheet_gap_range_is_honoured_and_validated():
+    """The parallel gap follows ``two_sheet_gap`` (the wide held-out set: 1-2 r apart,
+    a thin plate thicker than the patch radius that the field must keep open)."""
+
+    def parallel_gaps(cfg):
+        groups, centre = S._make_sheets("two_sheet", 600, np.random.default_rng(5), cfg)
+        ((idx, sheets),) = groups
+        parallel = centre[idx, 2] > 0  # crossing sheets are centred at 0
+        return sheets.shift[parallel, 1, 2] / cfg.r
+
+    default = parallel_gaps(S.SyntheticConfig())
+    assert default.min() >= 0.1 - 1e-9 and default.max() <= 1.0 + 1e-9
+    _, wide_cfg = S.heldout_config("wide_gap")
+    wide = parallel_gaps(wide_cfg)
+    assert wide.min() >= 1.0 - 1e-9 and wide.max() <= 2.0 + 1e-9 and wide.max() > 1.8
+    d = S.generate(200, seed=3, config=wide_cfg, family="two_sheet")
+    assert d.patches.shape == (200, K, 3) and d.udf.max() > 0.5 * wide_cfg.r
+    with pytest.raises(ValueError, match="two_sheet_gap"):
+        S.SyntheticConfig(two_sheet_gap=(0.0, 1.0))
+    with pytest.raises(ValueError, match="two_sheet_gap"):
+        S.SyntheticConfig(two_sheet_gap=(2.0, 1.0))
