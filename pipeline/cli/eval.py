@@ -53,6 +53,11 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
         "default: the suite's)",
     )
     p.add_argument(
+        "--weights",
+        help="ours' UDF weights file (default: the shipped one), to judge candidate "
+        "weights on a suite with everything else at the defaults",
+    )
+    p.add_argument(
         "--merge",
         nargs="+",
         default=None,
@@ -109,6 +114,8 @@ def _command_line(args: argparse.Namespace, suite: str) -> str:
             parts.append(f"--{name} " + " ".join(getattr(args, name)))
     if args.resolution:
         parts.append(f"--resolution {args.resolution}")
+    if args.weights:
+        parts.append(f"--weights {args.weights}")
     return "geola eval " + " ".join(parts)
 
 
@@ -136,6 +143,7 @@ def _run_scans(args: argparse.Namespace) -> int:
         resolution=args.resolution,
         device=args.device,
         threads=args.threads,
+        weights=args.weights,
         timeout_s=args.peer_timeout or SCAN_TIMEOUT_S,
         budget_s=None if args.budget_min is None else args.budget_min * 60,
         command=_command_line(args, "scans"),
@@ -198,6 +206,7 @@ def _run(args: argparse.Namespace) -> int:
         methods=args.methods,
         resolution=args.resolution,
         device=args.device,
+        weights=args.weights,
         budget_s=None if args.budget_min is None else args.budget_min * 60,
         peer_timeout_s=args.peer_timeout,
         scans=False if args.no_scans else None,

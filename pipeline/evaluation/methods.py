@@ -62,6 +62,7 @@ def run_method(
     resolution: int = 256,
     device: str = "auto",
     peer_timeout_s: float | None = None,
+    weights: str | None = None,
 ) -> MethodRun:
     """Run one named method; any exception is caught and recorded as a failure.
 
@@ -75,14 +76,22 @@ def run_method(
     peer_timeout_s : float, optional
         Limit per peer step (normals, surface), each run in a child process
         (default :data:`pipeline.evaluation.peers.PEER_TIMEOUT_S`).
+    weights : str, optional
+        Ours' UDF weights file (default: the shipped one); candidate weights are
+        judged on the suites with everything else at the defaults.
     """
     from pipeline.evaluation.peers import PEER_TIMEOUT_S, PEERS, run_peer
 
     t0 = time.perf_counter()
     try:
         if method in ("ours_adaptive", "ours_baseline"):
+            extra = {"weights": weights} if weights else {}
             return run_ours(
-                points, mode=method.removeprefix("ours_"), resolution=resolution, device=device
+                points,
+                mode=method.removeprefix("ours_"),
+                resolution=resolution,
+                device=device,
+                **extra,
             )
         if method in PEERS:
             r = run_peer(method, points, timeout_s=peer_timeout_s or PEER_TIMEOUT_S)

@@ -55,6 +55,7 @@ class ScanSuiteConfig:
     timeout_s: float = SCAN_TIMEOUT_S
     budget_s: float | None = None
     max_points: int = MAX_SCAN_POINTS
+    weights: str | None = None  # ours' UDF weights (None: the shipped default)
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -62,6 +63,8 @@ class ScanSuiteConfig:
         bad = [m for m in self.methods if m not in SCAN_METHODS]
         if bad:
             raise ValueError(f"unknown scan methods {bad}; choose from {', '.join(SCAN_METHODS)}")
+        if self.weights and not Path(self.weights).is_file():
+            raise ValueError(f"weights file not found: {self.weights}")
 
 
 def find_scans(scans_dir: Path, names: Sequence[str] | None) -> list[Path]:
@@ -80,7 +83,13 @@ def find_scans(scans_dir: Path, names: Sequence[str] | None) -> list[Path]:
     return sorted(set(picked))
 
 
-def ours_in_child(points: np.ndarray, resolution: int | None, device: str, threads: int | None):
+def ours_in_child(
+    points: np.ndarray,
+    resolution: int | None,
+    device: str,
+    threads: int | None,
+    weights: str | None = None,
+):
     """Ours with ``ReconstructConfig()`` defaults (run in the child process)."""
     from pipeline.config import ReconstructConfig
     from pipeline.io import PointCloud
@@ -91,6 +100,7 @@ def ours_in_child(points: np.ndarray, resolution: int | None, device: str, threa
 
         torch.set_num_threads(threads)
     over = {"device": device} | ({"resolution": resolution} if resolution else {})
+    over |= {"weights": weights} if weights else {}
     cloud = PointCloud.from_array(points, source="scan-input")
     t0 = time.perf_counter()
     res = reconstruct(cloud, ReconstructConfig.from_flat(**over) if over else ReconstructConfig())
@@ -118,7 +128,7 @@ def run_scan_method(method: str, points: np.ndarray, cfg: ScanSuiteConfig) -> di
     out: dict = {"method": method, "status": "ok", "reason": None, "vertices": None, "faces": None}
     try:
         if method == "ours":
-            args = (points, cfg.resolution, cfg.device, cfg.threads)
+            args = (points, cfg.resolution, cfg.device, cfg.threads, cfg.weights)
             got = in_child(ours_in_child, args, {}, cfg.timeout_s, "ours")
         else:
             r = run_peer(method, points, timeout_s=cfg.timeout_s, options=SCAN_PEER_OPTIONS[method])
@@ -158,6 +168,7 @@ def run_scan_suite(cfg: ScanSuiteConfig, *, log: Callable[[str], None] = print) 
         "command": cfg.command,
         "methods": list(cfg.methods),
         "resolution": cfg.resolution or "default",
+        "weights": cfg.weights or "default",
         "timeout_s": cfg.timeout_s,
         "max_points": cfg.max_points,
         "git": _git_head(),
@@ -241,7 +252,8 @@ def scan_tables(data: dict, *, previews: str | None = "previews") -> str:
         f"Command: `{meta.get('command', '')}`  ",
         f"Machine: {m.get('cpu')}, {m.get('cores')} cores, torch {m.get('torch')}, "
         f"GPU: {m.get('cuda') or 'none'}; shared, so compare times as ratios.  ",
-        f"Ours: `ReconstructConfig()` defaults (resolution {meta.get('resolution')}); "
+        f"Ours: `ReconstructConfig()` defaults (resolution {meta.get('resolution')}, "
+        f"weights {meta.get('weights', 'default')}); "
         "Poisson depth 9, 2 % density trim; BPA radii 1.5/3/6 x mean spacing; each method "
         f"in a child process, limit {meta.get('timeout_s', SCAN_TIMEOUT_S):.0f} s"
         + (f"; commit {meta['git']}" if meta.get("git") else "")

@@ -56,6 +56,7 @@ class SuiteConfig:
     preview_variant: str | None = "noisy"
     budget_s: float | None = None
     peer_timeout_s: float | None = None
+    weights: str | None = None  # ours' UDF weights (None: the shipped default)
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -75,6 +76,8 @@ class SuiteConfig:
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ValueError(f"unknown methods {bad}; choose from {', '.join(METHODS)}")
+        if self.weights and not Path(self.weights).is_file():
+            raise ValueError(f"weights file not found: {self.weights}")
 
 
 def find_shapes(meshes_dir: Path, shapes: Sequence[str] | None) -> list[Path]:
@@ -209,6 +212,7 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
                     resolution=cfg.resolution,
                     device=cfg.device,
                     peer_timeout_s=cfg.peer_timeout_s,
+                    weights=cfg.weights,
                 )
                 metrics = mesh_metrics(_mesh(run), gt)
                 rec = _record(shape, variant, run, metrics)
@@ -265,7 +269,10 @@ def run_scans(cfg: SuiteConfig, out: Path, *, log: Callable[[str], None] = print
             res = reconstruct(
                 cloud,
                 ReconstructConfig.from_flat(
-                    mode="adaptive", resolution=cfg.resolution, device=cfg.device
+                    mode="adaptive",
+                    resolution=cfg.resolution,
+                    device=cfg.device,
+                    **({"weights": cfg.weights} if cfg.weights else {}),
                 ),
             )
             row["wall"] = time.perf_counter() - t0

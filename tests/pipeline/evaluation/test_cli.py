@@ -40,3 +40,31 @@ def test_cli_report_only_rebuilds_from_records(tmp_path):
     assert "**Not run**" in (tmp_path / "summary.md").read_text()
     assert "(summary.md)" in readme.read_text()  # linked relative to the README
     assert json.loads((tmp_path / "records.json").read_text())["partial"] is False
+
+
+def test_cli_rejects_a_missing_weights_file(tmp_path, capsys):
+    code = main(["eval", "--quick", "--weights", str(tmp_path / "nope.pt"), "--out", str(tmp_path)])
+    assert code == 2
+    assert "weights file not found" in capsys.readouterr().err
+    code = main(
+        ["eval", "--suite", "scans", "--weights", str(tmp_path / "nope.pt"), "--out", str(tmp_path)]
+    )
+    assert code == 2
+
+
+def test_weights_reach_ours():
+    """``--weights`` judges candidate weights: ours runs with them, the rest at the defaults."""
+    import numpy as np
+
+    from pipeline.evaluation.methods import run_method
+    from pipeline.udf.checkpoint import WEIGHTS_DIR
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(3000, 3))
+    pts = 0.35 * pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    weights = WEIGHTS_DIR / "losf_lidar3.pt"
+    run = run_method("ours_adaptive", pts, resolution=32, weights=str(weights))
+    assert run.error is None, run.error
+    assert run.info["model"]["name"] == "losf-lidar3"
+    default = run_method("ours_adaptive", pts, resolution=32)
+    assert default.info["model"]["name"] != "losf-lidar3"
