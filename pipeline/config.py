@@ -315,12 +315,13 @@ class RadiusConfig:
         "network was trained on; false: the paper's s(sigma) always",
     )
     noisy_padding: NoisyPadding = _opt(
-        NoisyPadding.PAPER,
-        "padding of short patches on noisy data (noise >= 0.2 voxel): 'paper' (duplicate the "
-        "points where sigma > p60, else the centroid), 'centroid' (everywhere, the "
+        NoisyPadding.STRAYS,
+        "padding of short patches on noisy data (noise >= 0.2 voxel): 'strays' (the "
+        "centroid where the outlier step dropped points, else the paper's rule: on every "
+        "EVAL outliers cloud tried it wins, docs/adaptive.md session 8), 'paper' (duplicate "
+        "the points where sigma > p60, else the centroid), 'centroid' (everywhere, the "
         "baseline's rule: there sigma ranks the noise, so the paper's rule picks at random), "
-        "'denoised' (duplicate where the denoised sigma is above refine_threshold), 'strays' "
-        "(the centroid where the outlier step dropped points, else the paper's rule)",
+        "'denoised' (duplicate where the denoised sigma is above refine_threshold)",
     )
     robust_sigma: bool = _opt(
         False,

@@ -61,8 +61,14 @@ def test_noisy_padding_rules():
     pts = _noisy_sheet()
     base = dict(mode="adaptive", resolution=96, outliers="off")
     noise = 0.004  # >= 0.2 voxel at 96: noisy
-    paper = _coarse_duplicates(ReconstructConfig.from_flat(**base), pts, noise)
+    paper = _coarse_duplicates(
+        ReconstructConfig.from_flat(**base, noisy_padding="paper"), pts, noise
+    )
     assert 0.3 < paper.mean() < 0.5
+    # the default ('strays') is the paper's rule until the outlier step finds strays
+    default = ReconstructConfig.from_flat(**base)
+    np.testing.assert_array_equal(_coarse_duplicates(default, pts, noise), paper)
+    assert not _coarse_duplicates(default, pts, noise, strays=True).any()
     centroid = _coarse_duplicates(
         ReconstructConfig.from_flat(**base, noisy_padding="centroid"), pts, noise
     )
