@@ -19,12 +19,15 @@ from pipeline.udf.baseline import plane_udf
 from pipeline.udf.synthetic import generate, heldout_config
 
 N, SEED = 400, 4242
-THRESHOLDS = {  # MAE / r; shipped weights (step 12536) score, on these sets:
-    "smooth": 0.014,  # 0.0107 (quadric fit 0.021, plane 0.076)
-    "sharp": 0.042,  # 0.0321 (plane 0.129)
-    "boundary": 0.026,  # 0.0195 (plane 0.092)
-    "two_sheet": 0.045,  # 0.0344 (plane 0.090)
-    "noisy": 0.055,  # 0.0421 (plane 0.095); untrained residual model 0.069
+THRESHOLDS = {  # MAE / r; shipped losf_lidar4 (losf_small in brackets) score, on these sets:
+    "smooth": 0.014,  # 0.0110 [0.0107] (quadric fit 0.021, plane 0.076)
+    "sharp": 0.042,  # 0.0309 [0.0322] (plane 0.129)
+    "boundary": 0.026,  # 0.0197 [0.0198] (plane 0.092)
+    "two_sheet": 0.045,  # 0.0329 [0.0351] (plane 0.091)
+    "noisy": 0.055,  # 0.0426 [0.0419] (plane 0.095); untrained residual model 0.069
+    # two sheets 1-2 r apart (a thin plate under a small radius): losf_small 0.0893
+    # fails this, so it guards the fine-tune that keeps such plates open
+    "wide_gap": 0.047,  # 0.0357 (plane 0.184)
 }
 
 
@@ -52,7 +55,7 @@ def test_shipped_mae_under_threshold(shipped, sets, family):
     assert _mae(shipped, data, r) < THRESHOLDS[family]
 
 
-@pytest.mark.parametrize("family", ["sharp", "boundary", "two_sheet", "noisy"])
+@pytest.mark.parametrize("family", ["sharp", "boundary", "two_sheet", "noisy", "wide_gap"])
 def test_shipped_beats_the_plane_fit(shipped, sets, family):
     data, r = sets[family]
     plane = float(np.abs(plane_udf(data.queries, data.patches) - data.udf).mean() / r)
