@@ -85,13 +85,12 @@ def run_method(
     t0 = time.perf_counter()
     try:
         if method in ("ours_adaptive", "ours_baseline"):
-            extra = {"weights": weights} if weights else {}
             return run_ours(
                 points,
                 mode=method.removeprefix("ours_"),
                 resolution=resolution,
                 device=device,
-                **extra,
+                weights=weights,
             )
         if method in PEERS:
             r = run_peer(method, points, timeout_s=peer_timeout_s or PEER_TIMEOUT_S)

@@ -99,11 +99,12 @@ def ours_in_child(
         import torch
 
         torch.set_num_threads(threads)
-    over = {"device": device} | ({"resolution": resolution} if resolution else {})
-    over |= {"weights": weights} if weights else {}
+    over = {"device": device, "weights": weights} | (
+        {"resolution": resolution} if resolution else {}
+    )
     cloud = PointCloud.from_array(points, source="scan-input")
     t0 = time.perf_counter()
-    res = reconstruct(cloud, ReconstructConfig.from_flat(**over) if over else ReconstructConfig())
+    res = reconstruct(cloud, ReconstructConfig.from_flat(**over))
     wall = time.perf_counter() - t0
     report = res.report or {}
     timings = {k: float(v) for k, v in (report.get("timings") or {}).items()}

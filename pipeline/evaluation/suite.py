@@ -272,7 +272,7 @@ def run_scans(cfg: SuiteConfig, out: Path, *, log: Callable[[str], None] = print
                     mode="adaptive",
                     resolution=cfg.resolution,
                     device=cfg.device,
-                    **({"weights": cfg.weights} if cfg.weights else {}),
+                    weights=cfg.weights,
                 ),
             )
             row["wall"] = time.perf_counter() - t0

@@ -71,7 +71,7 @@ def test_untrained_network_fails_the_thresholds(shipped, sets, geo):
         assert _mae(untrained, data, r) > 1.1 * THRESHOLDS[family], family
 
 
-def test_lidar4_keeps_sheets_1_to_2_r_apart():
+def test_lidar4_keeps_sheets_1_to_2_r_apart(shipped):
     """``losf_lidar4.pt`` (the fine-tune with two sheets up to 2 r apart) reads the
     mid-plane of a thin plate under a small radius; ``losf_small.pt`` (0.089) and
     ``losf_lidar3.pt`` do not. Measured 0.0357 on this set."""
@@ -80,5 +80,4 @@ def test_lidar4_keeps_sheets_1_to_2_r_apart():
     f, cfg = heldout_config("wide_gap")
     data = generate(N, seed=SEED, config=cfg, family=f)
     lidar4 = load_predictor(WEIGHTS_DIR / "losf_lidar4.pt", device="cpu")
-    small = load_predictor(device="cpu")
-    assert _mae(lidar4, data, cfg.r) < 0.047 < _mae(small, data, cfg.r)
+    assert _mae(lidar4, data, cfg.r) < 0.047 < _mae(shipped, data, cfg.r)
