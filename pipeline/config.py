@@ -100,6 +100,19 @@ class NoisyPadding(StrEnum):
     STRAYS = "strays"
 
 
+class LayerChoice(StrEnum):
+    """Which side of a cleanly cut sausage the extractor keeps
+    (:func:`pipeline.extract.cut.one_layer`): ``seed``, wherever the cut's
+    random seed fell (the previous rule; tiles sharing a part could keep
+    different layers); ``geometry``, the same layer whatever the seed (facing
+    a fixed direction on a sheet, the outer on a curved shell); ``data``, that
+    and then the side that leaves fewer input points uncovered."""
+
+    SEED = "seed"
+    GEOMETRY = "geometry"
+    DATA = "data"
+
+
 class OutlierMode(StrEnum):
     """``auto`` drops stray points (:mod:`pipeline.outliers`); ``plane`` also drops
     the points far off the plane of their neighbours (``find_outliers(plane_ratio=)``:
@@ -397,6 +410,11 @@ class ExtractConfig:
         "keep both layers of a sausage whose best cut is still this unbalanced (a tube a "
         "few voxels across: a double wall instead of a torn part; None: take the best cut)",
     )
+    layer_choice: LayerChoice = _opt(
+        LayerChoice.DATA,
+        "which side of a clean cut is kept: data (the one leaving fewer points uncovered, "
+        "default), geometry (the same layer whatever the cut's seed) or seed (the old rule)",
+    )
     trim: float | None = _opt(
         1.5,
         "remove faces farther than this many max(spacing, voxel) from every input point: gaps "
@@ -415,6 +433,9 @@ class ExtractConfig:
     )
 
     def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "layer_choice", _enum(LayerChoice, "layer_choice", self.layer_choice)
+        )
         wi = self.whole_imbalance
         if wi is not None and (
             isinstance(wi, bool) or not isinstance(wi, int | float) or not 0 < wi <= 1

@@ -99,12 +99,17 @@ def _load_predictor(weights: str | None, device: str) -> Any:
 
 
 def _extract(
-    udf: np.ndarray, bounds: np.ndarray, *, whole_imbalance: float | None = None, **kwargs: Any
+    udf: np.ndarray,
+    bounds: np.ndarray,
+    *,
+    whole_imbalance: float | None = None,
+    layer_choice: str = "data",
+    **kwargs: Any,
 ) -> Any:
     """Indirection to the extractor (imported lazily: it pulls in torch code)."""
     from .extract import CutSettings, extract_mesh
 
-    cut = CutSettings(whole_imbalance=whole_imbalance)
+    cut = CutSettings(whole_imbalance=whole_imbalance, layer_choice=str(layer_choice))
     return extract_mesh(udf, bounds, cut_settings=cut, **kwargs)
 
 
@@ -375,6 +380,7 @@ def _mesh_on_grid(
             iso=cfg.extract.iso,
             cut=cfg.extract.cut,
             whole_imbalance=cfg.extract.whole_imbalance,
+            layer_choice=cfg.extract.layer_choice,
             device=cfg.runtime.device,
             progress=prog.stage("extract"),
             support=norm.points,  # parts the data holds are kept (thin poles, wires)

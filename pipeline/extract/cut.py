@@ -42,6 +42,10 @@ class CutSettings:
     #: default: always take the best cut; 0.4 keeps the thin-pole test's pole
     #: whole with ``losf_lidar3.pt``, docs/udf.md)
     whole_imbalance: float | None = None
+    #: which side of a clean cut is kept: "seed" (the source side, wherever
+    #: the random seed fell), "geometry" (:func:`_which_layer`) or "data"
+    #: (that, then :func:`_fewer_uncovered` when the points are given)
+    layer_choice: str = "data"
 
 
 @dataclass
@@ -56,6 +60,7 @@ class CutReport:
     retries: int = 0
     restored: int = 0
     whole: int = 0  #: sausages kept whole (see ``CutSettings.whole_imbalance``)
+    flipped: int = 0  #: clean cuts whose other side covers more of the points
 
 
 def one_layer(
@@ -65,6 +70,8 @@ def one_layer(
     settings: CutSettings | None = None,
     adjacency: tuple[np.ndarray, np.ndarray] | None = None,
     edges: np.ndarray | None = None,
+    support: np.ndarray | None = None,
+    support_tolerance: float = 2.0,
 ) -> tuple[np.ndarray, CutReport]:
     """Choose the faces of one layer of a shrunk double cover.
 
@@ -83,6 +90,15 @@ def one_layer(
         ``face_adjacency(faces)`` when the caller has it.
     edges : (e, 2) int, optional
         ``face_edges(faces)[0]`` (what ``edge_ids`` index), when the caller has it.
+    support : (p, 3) float, optional
+        The input points (grid-index coordinates). A sausage's cut is rarely
+        two clean layers where parts are thinner than the cover (a chair's
+        slats at 10k points): each side then misses parts the other has, and
+        the side kept decides how much the restore must put back as a double
+        wall. With the points, each cleanly cut sausage keeps the side that
+        leaves fewer of them farther than ``support_tolerance`` from its
+        vertices (:func:`_fewer_uncovered`); without them, or on a tie, the
+        geometric rule of :func:`_which_layer`.
 
     Returns
     -------
@@ -99,7 +115,8 @@ def one_layer(
     tri = vertices[faces]
     cen = tri.mean(1)
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    area = np.linalg.norm(nrm, axis=1)  # twice the area: only ratios are used
+    nrm /= np.maximum(area[:, None], 1e-12)
     if adjacency is None or edges is None:
         edges, eoc, _ = face_edges(faces)
         adjacency = face_adjacency(faces, eoc) if adjacency is None else adjacency
@@ -131,6 +148,7 @@ def one_layer(
     has = np.diff(counts.indptr) > 0
     major_of[has] = np.asarray(counts[has].argmax(axis=1)).ravel()
     dropped: list[np.ndarray] = []
+    clean_cuts: list[tuple[np.ndarray, np.ndarray]] = []  # (faces, kept side) of clean cuts
     for c in np.argsort(-size, kind="stable"):
         fidx = face_order[face_start[c] : face_start[c + 1]]
         row = counts.getrow(c)
@@ -160,6 +178,10 @@ def one_layer(
         side, imb, tries = _cut_component(
             fidx, pairs_all[sel], edge_len[edge_ids[sel]], nrm, partner, s, rng, local, pin
         )
+        if imb <= s.max_imbalance and s.layer_choice != "seed":  # by geometry, then by data
+            if not pin.any():  # (pinned faces stay: their twin shell is dropped)
+                side = _which_layer(side, area[fidx], nrm[fidx])
+            clean_cuts.append((fidx, side))
         rep.imbalance.append(imb)
         rep.retries += tries
         # a part, not the surface: a failed cut of most of the cover is the iso
@@ -169,6 +191,10 @@ def one_layer(
             side = np.ones(len(fidx), dtype=bool)
             rep.whole += 1
         keep[fidx[side]] = True
+    if s.layer_choice == "data" and support is not None and len(support) and clean_cuts:
+        for fidx in _fewer_uncovered(vertices, faces, cen, clean_cuts, support, support_tolerance):
+            keep[fidx] = ~keep[fidx]
+            rep.flipped += 1
     # a dropped shell's faces whose twin did not survive (its twin component was
     # cut there, or it has none) are the only cover of that part: restore them
     for fidx in dropped:
@@ -177,6 +203,79 @@ def one_layer(
         keep[fidx[lost]] = True
         rep.restored += int(lost.sum())
     return keep, rep
+
+
+#: A fixed direction (no axis: axis-aligned sheets are common) that orients a
+#: sheet's layer choice the same way in every run and every tile.
+_REFERENCE = np.array([0.8, 0.5, 0.33]) / np.linalg.norm([0.8, 0.5, 0.33])
+#: Above this |mean normal . _REFERENCE| a side is taken for a sheet, not a
+#: curved shell (whose outer layer is the larger one).
+_SHEET_ALIGNMENT = 0.3
+
+
+def _which_layer(side: np.ndarray, area: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """``side`` or its complement: the same layer whatever face seeded the cut.
+
+    The cut's source side is wherever the random seed fell, so two tiles
+    sharing a part could keep different layers (a tube's inner wall in one
+    and its outer one in the next), and the seam's vertices would lie a
+    residual shrink offset apart. The rule: where the side's area-weighted
+    mean normal points along :data:`_REFERENCE` or against it clearly (a
+    sheet), keep the layer facing along it; otherwise (a tube, a curved
+    shell: the mean normal nearly cancels) keep the larger layer, the outer.
+    """
+    a_side = float(area[side].sum())
+    a_other = float(area[~side].sum())
+    if a_side <= 0.0 or a_other <= 0.0:
+        return side
+    facing = float((area[side] * (nrm[side] @ _REFERENCE)).sum()) / a_side
+    if abs(facing) > _SHEET_ALIGNMENT:
+        return side if facing > 0 else ~side
+    return side if a_side >= a_other else ~side
+
+
+#: A side is swapped for the other only when that leaves this many fewer
+#: points uncovered, and this fraction of the sausage's points: a tie (both
+#: layers on the data, the usual case) keeps the geometric rule.
+_FLIP_MIN_POINTS = 20
+_FLIP_MIN_FRACTION = 0.01
+
+
+def _fewer_uncovered(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    cen: np.ndarray,
+    cuts: list[tuple[np.ndarray, np.ndarray]],
+    support: np.ndarray,
+    tol: float,
+) -> list[np.ndarray]:
+    """The clean cuts (their face ids) whose dropped side leaves clearly fewer
+    support points farther than ``tol`` from its vertices than the kept side.
+
+    Each point is counted for the sausage of the cover face nearest to it
+    (within ``tol`` + 1, else it is no sausage's); all sausages are measured
+    at once against two trees, the kept sides' vertices and the dropped ones'.
+    """
+    sausage = np.concatenate([np.full(len(f), i) for i, (f, _) in enumerate(cuts)])
+    fid = np.concatenate([f for f, _ in cuts])
+    kept = np.concatenate([side for _, side in cuts])
+    d, near = cKDTree(cen[fid]).query(support, k=1, distance_upper_bound=tol + 1.0)
+    mine = np.isfinite(d)
+    pts, owner = support[mine], sausage[near[mine]]
+    if len(pts) == 0:
+        return []
+    uncovered = []
+    for side in (kept, ~kept):
+        used = np.unique(faces[fid[side]].ravel())
+        if len(used) == 0:
+            uncovered.append(np.bincount(owner, minlength=len(cuts)))
+            continue
+        dd, _ = cKDTree(vertices[used]).query(pts, k=1, distance_upper_bound=tol)
+        uncovered.append(np.bincount(owner[~np.isfinite(dd)], minlength=len(cuts)))
+    n = np.bincount(owner, minlength=len(cuts))
+    gain = uncovered[0] - uncovered[1]
+    better = (gain >= _FLIP_MIN_POINTS) & (gain >= _FLIP_MIN_FRACTION * n)
+    return [cuts[i][0] for i in np.flatnonzero(better)]
 
 
 def _partners(cen: np.ndarray, nrm: np.ndarray, radius: float) -> np.ndarray:

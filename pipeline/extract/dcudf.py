@@ -154,6 +154,10 @@ def extract_mesh(
     timings: dict[str, float] = {}
     cpu: dict[str, float] = {}  # process CPU seconds per step: a check on noisy wall times
     best: tuple | None = None  # (kept fraction, x, faces, info) of the fullest failed attempt
+    sup = tol = None
+    if support is not None and len(support):
+        sup = (np.asarray(support, dtype=np.float64) - lo) / h  # grid-index units
+        tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
     for i, level in enumerate(levels):
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
@@ -172,6 +176,7 @@ def extract_mesh(
             cut,
             cut_settings,
             report,  # monotone: a retry holds at the fraction the first attempt reached
+            (sup, tol),
         )
         for k, v in step_s.items():  # a retry's time is part of the stage's time
             timings[k] = timings.get(k, 0.0) + v
@@ -192,10 +197,7 @@ def extract_mesh(
     info["iso_tried"] = tried
     c0 = time.process_time()
     t0 = time.perf_counter()
-    sup = tol = None
-    if support is not None and len(support):
-        sup = (np.asarray(support, dtype=np.float64) - lo) / h  # grid-index units
-        tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
+    if sup is not None:
         if cut:
             faces, info["restored_supported_faces"] = _restore_supported(
                 x, faces, dropped, sup, tol, min_support
@@ -221,6 +223,7 @@ def _cover_shrink_cut(
     cut: bool,
     cut_settings: CutSettings | None,
     report: Callable[[float], None],
+    support: tuple[np.ndarray | None, float | None] = (None, None),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float], dict[str, float], dict]:
     """One extraction attempt at ``iso``: cover, shrink, cut; ``faces`` (the kept
     ones) and the cover's dropped faces index ``x``."""
@@ -276,8 +279,15 @@ def _cover_shrink_cut(
         info["shrink_iterations"] = shrunk.get("iterations")
         kept_mask = np.ones(len(faces), bool)
         if cut:
+            sup, tol = support
             keep, rep = one_layer(
-                x, faces, settings=cut_settings, adjacency=(pairs, edge_ids), edges=edges
+                x,
+                faces,
+                settings=cut_settings,
+                adjacency=(pairs, edge_ids),
+                edges=edges,
+                support=sup,
+                support_tolerance=tol if tol is not None else 2.0,
             )
             rows = np.flatnonzero(keep)
             rows = rows[
@@ -298,6 +308,7 @@ def _cover_shrink_cut(
                 cut_imbalance=[round(v_, 4) for v_ in rep.imbalance],
                 cut_retries=rep.retries,
                 restored_faces=rep.restored,
+                flipped_cuts=rep.flipped,
                 sausages_kept_whole=rep.whole,
             )
         timings["cut"] += time.perf_counter() - t0

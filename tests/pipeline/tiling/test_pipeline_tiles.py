@@ -98,14 +98,16 @@ def _run_tiled(tmp_path, pts, name):
 def test_noisy_tube_tiles_agree_on_their_seams(tmp_path):
     """A noisy open tube across three tiles: the tiles evaluate the shared sites
     with the same radius and the same patch, so most seam vertices coincide
-    before any snapping (measured 500 of 655 with the partial fill, 697 of 697
-    without it; 270 of 656 with per-tile schedules and per-run random subsets)
-    and no seam edge stays open."""
+    before any snapping, and every tile keeps the same layer of the tube (the
+    outer: ``cut._which_layer``), so almost all do (measured 700 of 700 with
+    losf_small and losf_lidar4; 504 of 655 and 318 of 656 when the cut's random
+    seed chose the layer per tile, 270 of 656 with per-tile schedules and
+    per-run random subsets) and no seam edge stays open."""
     pts, _ = cylinder(120_000, seed=0)
     pts = pts + np.random.default_rng(1).normal(0.0, 0.2 * VOXEL, pts.shape)  # 4 mm
     report = _run_tiled(tmp_path, pts, "tube")
     assert report["counts"]["tiles"] == 3
     m = report["merge"]
     assert m["snapped_vertices"] > 300
-    assert m["coincident_vertices"] >= 0.7 * m["snapped_vertices"]
+    assert m["coincident_vertices"] >= 0.95 * m["snapped_vertices"]
     assert m["seam_boundary_edges"] == 0
