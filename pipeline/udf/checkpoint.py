@@ -13,7 +13,7 @@ from .config import ModelConfig
 from .model import LocalUDFNet
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "losf_small.pt"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "losf_lidar4.pt"
 FORMAT = "geola-udf-1"
 
 

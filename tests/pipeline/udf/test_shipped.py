@@ -19,12 +19,15 @@ from pipeline.udf.baseline import plane_udf
 from pipeline.udf.synthetic import generate, heldout_config
 
 N, SEED = 400, 4242
-THRESHOLDS = {  # MAE / r; shipped losf_small (losf_lidar4 in brackets) score, on these sets:
-    "smooth": 0.014,  # 0.0107 [0.0110] (quadric fit 0.021, plane 0.076)
-    "sharp": 0.042,  # 0.0322 [0.0309] (plane 0.129)
-    "boundary": 0.026,  # 0.0198 [0.0197] (plane 0.092)
-    "two_sheet": 0.045,  # 0.0351 [0.0329] (plane 0.091)
-    "noisy": 0.055,  # 0.0419 [0.0426] (plane 0.095); untrained residual model 0.069
+THRESHOLDS = {  # MAE / r; shipped losf_lidar4 (losf_small in brackets) score, on these sets:
+    "smooth": 0.014,  # 0.0110 [0.0107] (quadric fit 0.021, plane 0.076)
+    "sharp": 0.042,  # 0.0309 [0.0322] (plane 0.129)
+    "boundary": 0.026,  # 0.0197 [0.0198] (plane 0.092)
+    "two_sheet": 0.045,  # 0.0329 [0.0351] (plane 0.091)
+    "noisy": 0.055,  # 0.0426 [0.0419] (plane 0.095); untrained residual model 0.069
+    # two sheets 1-2 r apart (a thin plate under a small radius): losf_small 0.0893
+    # fails this, so it guards the fine-tune that keeps such plates open
+    "wide_gap": 0.047,  # 0.0357 (plane 0.184)
 }
 
 
@@ -52,7 +55,7 @@ def test_shipped_mae_under_threshold(shipped, sets, family):
     assert _mae(shipped, data, r) < THRESHOLDS[family]
 
 
-@pytest.mark.parametrize("family", ["sharp", "boundary", "two_sheet", "noisy"])
+@pytest.mark.parametrize("family", ["sharp", "boundary", "two_sheet", "noisy", "wide_gap"])
 def test_shipped_beats_the_plane_fit(shipped, sets, family):
     data, r = sets[family]
     plane = float(np.abs(plane_udf(data.queries, data.patches) - data.udf).mean() / r)
@@ -71,13 +74,13 @@ def test_untrained_network_fails_the_thresholds(shipped, sets, geo):
         assert _mae(untrained, data, r) > 1.1 * THRESHOLDS[family], family
 
 
-def test_lidar4_keeps_sheets_1_to_2_r_apart(shipped):
-    """``losf_lidar4.pt`` (the fine-tune with two sheets up to 2 r apart) reads the
-    mid-plane of a thin plate under a small radius; ``losf_small.pt`` (0.089) and
-    ``losf_lidar3.pt`` do not. Measured 0.0357 on this set."""
+def test_wide_gap_set_tells_the_weights_apart(shipped):
+    """The wide-gap set (two sheets 1-2 r apart: a thin plate under a small
+    radius) is what the fine-tune to ``losf_lidar4.pt`` fixed: the previous
+    default ``losf_small.pt`` (0.089) fails the bound the shipped weights meet."""
     from pipeline.udf.checkpoint import WEIGHTS_DIR
 
     f, cfg = heldout_config("wide_gap")
     data = generate(N, seed=SEED, config=cfg, family=f)
-    lidar4 = load_predictor(WEIGHTS_DIR / "losf_lidar4.pt", device="cpu")
-    assert _mae(lidar4, data, cfg.r) < 0.047 < _mae(shipped, data, cfg.r)
+    small = load_predictor(WEIGHTS_DIR / "losf_small.pt", device="cpu")
+    assert _mae(shipped, data, cfg.r) < THRESHOLDS["wide_gap"] < _mae(small, data, cfg.r)
