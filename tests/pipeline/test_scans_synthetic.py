@@ -73,27 +73,24 @@ def _pole_scene() -> tuple[np.ndarray, np.ndarray]:
 def _pole_pieces(res, pts: np.ndarray, pole: np.ndarray) -> int:
     mesh = trimesh.Trimesh(res.vertices, res.faces, process=False)
     _, d, _ = trimesh.proximity.closest_point(mesh, pole)
-    assert np.mean(d <= 2 * scan_spacing(pts)) >= 0.9  # the pole is there
+    tol = 2 * scan_spacing(pts)
+    assert np.mean(d <= tol) >= 0.9  # the pole is there
+    # all the way up: every 10th of its height holds pole points on the mesh
+    band = np.minimum((pole[:, 2] / 0.2).astype(int), 9)
+    assert all(np.mean(d[band == b] <= tol) >= 0.8 for b in range(10))
     # the pieces of its faces above the ground
     up = mesh.submesh([np.flatnonzero(mesh.triangles_center[:, 2] > 0.3)], append=True)
     return len(up.split(only_watertight=False))
 
 
-def test_thin_pole_two_spacings_across_survives_as_one_component():
+def test_thin_pole_two_spacings_across_survives_whole_height():
+    """A pole 2 spacings across on a ground plane is meshed over its whole
+    height. Its cover is thinner than the cut can split (best cut 0.40
+    unbalanced with ``losf_lidar4.pt``), so the restore of supported faces puts
+    the dropped side back: the pole is one tube plus, with these weights, an
+    overlapping piece of the kept side over part of its height (2 pieces;
+    whether it is 1 or 2 flips with float rounding, docs/udf.md), never
+    broken into pieces that leave part of it bare."""
     pts, pole = _pole_scene()
     res, _ = _run(pts)
-    assert _pole_pieces(res, pts, pole) == 1
-
-
-def test_whole_imbalance_keeps_the_lidar_weights_pole_in_one_piece():
-    """With ``losf_lidar3.pt`` the pole's min-cut is badly unbalanced (0.48) and
-    the restore of supported faces leaves it in two pieces; keeping a sausage
-    whose best cut is that unbalanced whole (``whole_imbalance``) joins them."""
-    pts, pole = _pole_scene()
-    w = "pipeline/udf/weights/losf_lidar3.pt"
-    pieces = {}
-    for wi in (None, 0.4):
-        cfg = ReconstructConfig.from_flat(CFG.to_flat(), weights=w, whole_imbalance=wi)
-        res = reconstruct(PointCloud.from_array(pts), cfg)
-        pieces[wi] = _pole_pieces(res, pts, pole)
-    assert pieces == {None: 2, 0.4: 1}
+    assert _pole_pieces(res, pts, pole) <= 2

@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from pipeline.extract import ExtractResult, extract_mesh
+from pipeline.extract import CutSettings, ExtractResult, extract_mesh
 from pipeline.extract.topology import (
     boundary_edge_count,
     euler_characteristic,
@@ -313,3 +313,30 @@ def test_resumed_shrinking_ends_where_a_whole_run_ends() -> None:
         verts, faces, field, device=dev, schedule=ShrinkSchedule(converged_fraction=0)
     )
     assert np.allclose(resumed, whole, atol=1e-5)
+
+
+def test_whole_imbalance_keeps_a_thin_part_whole() -> None:
+    """A line (a wire thinner than the cover's offset) beside a sheet: the wire's
+    cover is one sausage with no two layers, so its best cut is unbalanced and
+    keeps part of it; ``whole_imbalance`` keeps that sausage whole, the sheet
+    (most of the cover) is still cut."""
+    n = 64
+    axes = [np.linspace(-0.5, 0.5, n)] * 3
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    sheet = S.sheet(half=0.4, z0=-0.3).distance(p)
+    z = np.clip(p[:, 2], -0.1, 0.4)
+    wire = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2 + (p[:, 2] - z) ** 2)
+    udf = np.minimum(sheet, wire).reshape(n, n, n).astype(np.float32)
+    both = extract_mesh(udf, S.BOUNDS, device="cpu", cut=False, iso=1.2)
+    on_wire = (both.vertices[both.faces].mean(1)[:, 2] > -0.05).sum()
+    runs = {}
+    for wi in (None, 0.3):
+        r = extract_mesh(
+            udf, S.BOUNDS, device="cpu", iso=1.2, cut_settings=CutSettings(whole_imbalance=wi)
+        )
+        runs[wi] = (
+            (r.vertices[r.faces].mean(1)[:, 2] > -0.05).sum(),
+            r.info["sausages_kept_whole"],
+        )
+    assert runs[0.3][1] == 1 and runs[0.3][0] >= 0.95 * on_wire
+    assert runs[None][1] == 0 and runs[None][0] < 0.9 * on_wire
