@@ -178,10 +178,9 @@ def one_layer(
         side, imb, tries = _cut_component(
             fidx, pairs_all[sel], edge_len[edge_ids[sel]], nrm, partner, s, rng, local, pin
         )
-        if imb <= s.max_imbalance and s.layer_choice != "seed":  # by geometry, then by data
-            if not pin.any():  # (pinned faces stay: their twin shell is dropped)
-                side = _which_layer(side, area[fidx], nrm[fidx])
-            clean_cuts.append((fidx, side))
+        clean = imb <= s.max_imbalance and s.layer_choice != "seed"  # by geometry, then data
+        if clean and not pin.any():  # (pinned faces stay: their twin shell is dropped)
+            side = _which_layer(side, area[fidx], nrm[fidx])
         rep.imbalance.append(imb)
         rep.retries += tries
         # a part, not the surface: a failed cut of most of the cover is the iso
@@ -190,6 +189,8 @@ def one_layer(
         if s.whole_imbalance is not None and imb >= s.whole_imbalance and part:
             side = np.ones(len(fidx), dtype=bool)
             rep.whole += 1
+        elif clean:  # a sausage kept whole has no other side to swap to
+            clean_cuts.append((fidx, side))
         keep[fidx[side]] = True
     if s.layer_choice == "data" and support is not None and len(support) and clean_cuts:
         for fidx in _fewer_uncovered(vertices, faces, cen, clean_cuts, support, support_tolerance):
@@ -259,23 +260,40 @@ def _fewer_uncovered(
     sausage = np.concatenate([np.full(len(f), i) for i, (f, _) in enumerate(cuts)])
     fid = np.concatenate([f for f, _ in cuts])
     kept = np.concatenate([side for _, side in cuts])
-    d, near = cKDTree(cen[fid]).query(support, k=1, distance_upper_bound=tol + 1.0)
-    mine = np.isfinite(d)
+    near = nearest_face(cen[fid], support, tol)
+    mine = near >= 0
     pts, owner = support[mine], sausage[near[mine]]
     if len(pts) == 0:
         return []
-    uncovered = []
-    for side in (kept, ~kept):
-        used = np.unique(faces[fid[side]].ravel())
-        if len(used) == 0:
-            uncovered.append(np.bincount(owner, minlength=len(cuts)))
-            continue
-        dd, _ = cKDTree(vertices[used]).query(pts, k=1, distance_upper_bound=tol)
-        uncovered.append(np.bincount(owner[~np.isfinite(dd)], minlength=len(cuts)))
+    uncovered = [
+        np.bincount(
+            owner[points_uncovered(vertices, faces[fid[side]], pts, tol)], minlength=len(cuts)
+        )
+        for side in (kept, ~kept)
+    ]
     n = np.bincount(owner, minlength=len(cuts))
     gain = uncovered[0] - uncovered[1]
     better = (gain >= _FLIP_MIN_POINTS) & (gain >= _FLIP_MIN_FRACTION * n)
     return [cuts[i][0] for i in np.flatnonzero(better)]
+
+
+def points_uncovered(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, tol: float
+) -> np.ndarray:
+    """Mask of the ``points`` with no vertex of ``faces`` within ``tol`` (all of
+    them when there are no faces): what the cut or the clean-up left bare."""
+    used = np.unique(faces.ravel()) if len(faces) else np.zeros(0, np.int64)
+    if len(used) == 0:
+        return np.ones(len(points), dtype=bool)
+    d, _ = cKDTree(vertices[used]).query(points, k=1, distance_upper_bound=tol)
+    return ~np.isfinite(d)
+
+
+def nearest_face(cen: np.ndarray, points: np.ndarray, tol: float) -> np.ndarray:
+    """Per point, the index of the nearest face centroid within ``tol`` + 1 voxel
+    (the cover lies up to about a voxel off the data), -1 beyond."""
+    d, i = cKDTree(cen).query(points, k=1, distance_upper_bound=tol + 1.0)
+    return np.where(np.isfinite(d), i, -1)
 
 
 def _partners(cen: np.ndarray, nrm: np.ndarray, radius: float) -> np.ndarray:

@@ -20,7 +20,13 @@ from scipy.spatial import cKDTree
 
 from pipeline.device import resolve_device
 from pipeline.extract.cover import double_cover
-from pipeline.extract.cut import CutSettings, one_layer, peel_flaps
+from pipeline.extract.cut import (
+    CutSettings,
+    nearest_face,
+    one_layer,
+    peel_flaps,
+    points_uncovered,
+)
 from pipeline.extract.field import CallableField, cap_far_values
 from pipeline.extract.interpolate import GridField
 from pipeline.extract.optimise import ShrinkSchedule, shrink_cover
@@ -154,10 +160,10 @@ def extract_mesh(
     timings: dict[str, float] = {}
     cpu: dict[str, float] = {}  # process CPU seconds per step: a check on noisy wall times
     best: tuple | None = None  # (kept fraction, x, faces, info) of the fullest failed attempt
-    sup = tol = None
+    sup = None
     if support is not None and len(support):
         sup = (np.asarray(support, dtype=np.float64) - lo) / h  # grid-index units
-        tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
+    tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
     for i, level in enumerate(levels):
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
@@ -176,7 +182,8 @@ def extract_mesh(
             cut,
             cut_settings,
             report,  # monotone: a retry holds at the fraction the first attempt reached
-            (sup, tol),
+            sup,
+            tol,
         )
         for k, v in step_s.items():  # a retry's time is part of the stage's time
             timings[k] = timings.get(k, 0.0) + v
@@ -223,7 +230,8 @@ def _cover_shrink_cut(
     cut: bool,
     cut_settings: CutSettings | None,
     report: Callable[[float], None],
-    support: tuple[np.ndarray | None, float | None] = (None, None),
+    support: np.ndarray | None = None,
+    support_tolerance: float = 2.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float], dict[str, float], dict]:
     """One extraction attempt at ``iso``: cover, shrink, cut; ``faces`` (the kept
     ones) and the cover's dropped faces index ``x``."""
@@ -279,15 +287,14 @@ def _cover_shrink_cut(
         info["shrink_iterations"] = shrunk.get("iterations")
         kept_mask = np.ones(len(faces), bool)
         if cut:
-            sup, tol = support
             keep, rep = one_layer(
                 x,
                 faces,
                 settings=cut_settings,
                 adjacency=(pairs, edge_ids),
                 edges=edges,
-                support=sup,
-                support_tolerance=tol if tol is not None else 2.0,
+                support=support,
+                support_tolerance=support_tolerance,
             )
             rows = np.flatnonzero(keep)
             rows = rows[
@@ -382,10 +389,8 @@ def _support_counts(
 ) -> np.ndarray:
     """Per label, the support points whose nearest face centroid (within ``tol``)
     carries that label."""
-    cen = x[faces].mean(axis=1)
-    d, i = cKDTree(cen).query(sup, k=1, distance_upper_bound=tol + 1.0)
-    ok = np.isfinite(d)
-    return np.bincount(label[i[ok]], minlength=int(label.max()) + 1)
+    i = nearest_face(x[faces].mean(axis=1), sup, tol)
+    return np.bincount(label[i[i >= 0]], minlength=int(label.max()) + 1)
 
 
 def _restore_supported(
@@ -406,12 +411,7 @@ def _restore_supported(
     both layers of a thin part may come back, which lies on the data (a double
     wall) instead of losing it.
     """
-    used = np.unique(faces.ravel()) if len(faces) else np.zeros(0, np.int64)
-    if len(used):
-        d, _ = cKDTree(x[used]).query(sup, k=1, distance_upper_bound=tol)
-        lost = sup[~np.isfinite(d)]
-    else:
-        lost = sup
+    lost = sup[points_uncovered(x, faces, sup, tol)]
     if len(lost) < min_support or len(dropped) == 0:
         return faces, 0
     cen = x[dropped].mean(axis=1)
