@@ -33,6 +33,7 @@ __all__ = [
     "ExtractConfig",
     "FillConfig",
     "FillRule",
+    "LayerChoice",
     "Mode",
     "OPTIONS",
     "OutlierMode",
@@ -41,6 +42,7 @@ __all__ = [
     "RuntimeConfig",
     "SamplingConfig",
     "SigmaRule",
+    "SnapFit",
     "AUTO",
     "check_resolution",
     "check_voxel",
@@ -98,6 +100,16 @@ class NoisyPadding(StrEnum):
     #: the centroid where the outlier step found strays (more may remain, and a
     #: duplicated patch multiplies them), else the paper's rule
     STRAYS = "strays"
+
+
+class SnapFit(StrEnum):
+    """The local fit the sub-voxel snap moves vertices onto (:mod:`pipeline.snap`):
+    ``quadric``, a height quadric that follows the surface's curvature (also at
+    creases; more points on noisy data); ``plane``, the previous rule, the
+    weighted plane of 12 points, skipped where the neighbourhood is not flat."""
+
+    QUADRIC = "quadric"
+    PLANE = "plane"
 
 
 class LayerChoice(StrEnum):
@@ -420,8 +432,11 @@ class ExtractConfig:
         "remove faces farther than this many max(spacing, voxel) from every input point: gaps "
         "up to twice that close, wider ones stay open (none: keep all)",
     )
-    snap: bool = _opt(
-        True, "move vertices onto the local planes of the input points (sub-voxel; not at creases)"
+    snap: bool = _opt(True, "move vertices onto local fits of the input points (sub-voxel)")
+    snap_fit: SnapFit = _opt(
+        SnapFit.QUADRIC,
+        "the snap's local fit: quadric (follows curvature, default) or plane (the previous "
+        "rule: flat neighbourhoods only)",
     )
     retry_coarser: bool = _opt(
         True, "when the self-check fails, retry once on a grid half as fine and keep the better"
@@ -436,6 +451,7 @@ class ExtractConfig:
         object.__setattr__(
             self, "layer_choice", _enum(LayerChoice, "layer_choice", self.layer_choice)
         )
+        object.__setattr__(self, "snap_fit", _enum(SnapFit, "snap_fit", self.snap_fit))
         wi = self.whole_imbalance
         if wi is not None and (
             isinstance(wi, bool) or not isinstance(wi, int | float) or not 0 < wi <= 1

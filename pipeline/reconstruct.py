@@ -393,7 +393,11 @@ def _mesh_on_grid(
     ext.info["smooth_sigma_voxels"] = round(blur, 4)
     if cfg.extract.snap:  # sub-voxel: onto the surface the points define
         ext.vertices, ext.info["snap"] = snap_to_points(
-            ext.vertices, norm.points, max_shift=grid.h, tree=norm.tree
+            ext.vertices,
+            norm.points,
+            max_shift=grid.h,
+            fit=cfg.extract.snap_fit,
+            tree=norm.tree,
         )
     if cfg.extract.trim is not None:  # open the gaps no point supports
         ext.vertices, ext.faces, ext.info["trim"] = trim_unsupported(

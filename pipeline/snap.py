@@ -3,17 +3,30 @@
 DCUDF's vertices sit on the learned field's zero set, which on clean data is
 within a fraction of a voxel of the surface but not on it; ball pivoting
 interpolates the points and so sits at the sampling floor (issue 14). This
-step moves each vertex along the normal of a robust local plane fit of its
-nearest input points, onto that plane:
+step moves each vertex along the normal n of a Gaussian-weighted local fit of
+its ``k`` nearest input points, onto that fit, by at most ``max_shift``:
 
-    v' = v + clip(n . (c - v), -max_shift, max_shift) n
+- ``quadric`` (default): a weighted least-squares height quadric
+  ``z = a x^2 + b xy + c y^2 + d x + e y + f`` in the frame of the
+  neighbourhood's principal axes, evaluated under the vertex. A plane through
+  the centroid of points on a curved surface lies on its concave side by about
+  the sagitta of the neighbourhood, which on a 10k-point cloud is the F1
+  threshold itself (spacing 0.016: 12 points span 0.03; at a curvature radius
+  of 0.1 the sagitta is 0.005); the quadric follows the curvature, so it can
+  also run at creases and corners (the move is still capped). Where the points
+  are noisy at the fit's own scale (the 30th percentile of the 12-point fits'
+  residuals at least :data:`NOISY_RESIDUAL` voxel) the fits take
+  :data:`NOISY_K` points, so the six coefficients average the noise. The fits
+  decide this, not the cloud's plane-fit noise (``pipeline.scale``): on a
+  sparse cloud of a detailed shape that reads curvature as noise (the EVAL
+  sparse truck: 0.35 voxel, where the 12-point quadrics leave 0.08 and truly
+  noisy clouds 0.26-0.28), and 24 points there span too much of the shape.
+- ``plane`` (the previous rule): ``v' = v + (n . (c - v)) n`` with ``c`` the
+  weighted centroid, skipped where the neighbourhood is not a plane (surface
+  variation above :data:`MAX_VARIATION`: a crease, a corner, two close sheets).
 
-with c the Gaussian-weighted centroid and n the normal (smallest principal
-axis) of the ``k`` nearest points. Where that neighbourhood is not a plane (a
-crease, a corner, two close sheets: surface variation above ``max_variation``)
-the vertex is left where the field put it, so features are not rounded off;
-on noisy input the plane is a local average of the noise, so the step smooths
-rather than roughens. Vectorised: one kNN query and a batch of 3x3 problems.
+Vectorised: one kNN query and a compiled loop over the vertices
+(:mod:`pipeline.snap_kernels`).
 """
 
 from __future__ import annotations
@@ -21,14 +34,30 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .eig3 import eigh3
+from .config import SnapFit
+from .snap_kernels import local_fits
 
-__all__ = ["snap_to_points"]
+__all__ = ["NOISY_K", "NOISY_RESIDUAL", "SNAP_K", "snap_to_points"]
 
-#: Points per local plane fit.
+#: Points per local fit on clean data.
 SNAP_K = 12
-#: Above this surface variation l0 / (l0 + l1 + l2) the neighbourhood is not a plane.
+#: Points per quadric fit on noisy data: 12 points for 6 coefficients follow
+#: the noise (EVAL noisy, 8 shapes: CD x100 0.287 with 12, 0.272 with 24,
+#: against 0.283 for the plane; results/ab_snap_fit.jsonl).
+NOISY_K = 24
+#: The 12-point quadrics' 30th-percentile weighted residual, in voxels, from
+#: which the points count as noisy at the fit's scale (EVAL noisy and outliers:
+#: 0.26-0.28; clean and sparse clouds: at most 0.08).
+NOISY_RESIDUAL = 0.15
+#: Percentile of the fits' residuals that decides (the flatter part of the
+#: surface: curvature the quadric misses is in the upper tail, noise is everywhere).
+RESIDUAL_PERCENTILE = 30
+#: The plane fit's gate: above this surface variation l0 / (l0 + l1 + l2) the
+#: neighbourhood is not a plane and the vertex stays.
 MAX_VARIATION = 0.03
+#: Tikhonov weight on the quadric's curvature terms (coordinates in units of
+#: the k-th neighbour distance, weights summing to 1).
+RIDGE = 1e-3
 _CHUNK = 65536
 
 
@@ -37,11 +66,12 @@ def snap_to_points(
     points: np.ndarray,
     *,
     max_shift: float,
-    k: int = SNAP_K,
-    max_variation: float = MAX_VARIATION,
+    fit: SnapFit | str = SnapFit.QUADRIC,
+    k: int | None = None,
+    max_variation: float | None = None,
     tree: cKDTree | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """Vertices moved onto the local planes of ``points`` (same frame).
+    """Vertices moved onto the local fits of ``points`` (same frame).
 
     Parameters
     ----------
@@ -50,46 +80,58 @@ def snap_to_points(
     max_shift : float
         Largest move (e.g. one voxel): the field already put the vertex within
         about that of the surface, so a larger move means a wrong neighbourhood.
-    k, max_variation
-        See the module docstring.
+    fit : "quadric" or "plane"
+    k : int, optional
+        Points per fit (default: :data:`SNAP_K`, or :data:`NOISY_K` for a quadric
+        where the 12-point fits say the points are noisy; see the module docstring).
+    max_variation : float, optional
+        Leave vertices whose neighbourhood's surface variation is above this
+        (default: :data:`MAX_VARIATION` for the plane, no gate for the quadric).
 
     Returns
     -------
     vertices : (v, 3) float64
     info : dict
-        ``moved`` (vertices moved), ``mean_shift``, ``k``, ``max_variation``.
+        ``moved`` (vertices moved), ``mean_shift``, ``fit``, ``k``, ``max_variation``,
+        ``residual_voxels`` (the 12-point quadrics' residual percentile that chose
+        ``k``, in units of ``max_shift``; absent when ``k`` was given or for the plane).
     """
+    fit = SnapFit(fit)
+    if max_variation is None:
+        max_variation = MAX_VARIATION if fit is SnapFit.PLANE else 1.0
     v = np.asarray(vertices, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
-    k = int(min(k, len(pts)))
-    if len(v) == 0 or k < 3:
-        return v.copy(), {"moved": 0, "mean_shift": 0.0, "k": k, "max_variation": max_variation}
+    quadric = fit is SnapFit.QUADRIC
+    choose = k is None and quadric
+    k = int(min(SNAP_K if k is None else k, len(pts)))
+    info = {"moved": 0, "mean_shift": 0.0, "fit": fit.value, "k": k, "max_variation": max_variation}
+    if len(v) == 0 or k < (6 if quadric else 3):
+        return v.copy(), info
     tree = tree if tree is not None else cKDTree(pts)
+    shift, n, variation, residual = _fits(v, pts, tree, k, quadric)
+    if choose:
+        level = float(np.nanpercentile(residual, RESIDUAL_PERCENTILE)) / max_shift
+        info["residual_voxels"] = round(level, 4)
+        if level >= NOISY_RESIDUAL and len(pts) >= NOISY_K:
+            info["k"] = k = NOISY_K
+            shift, n, variation, _ = _fits(v, pts, tree, k, quadric)
+    ok = (variation <= max_variation) & (np.abs(shift) <= max_shift) & (shift != 0.0)
     out = v.copy()
-    moved = 0
-    total = 0.0
+    out[ok] = v[ok] + shift[ok, None] * n[ok]
+    info.update(
+        moved=int(ok.sum()), mean_shift=float(np.abs(shift[ok]).sum()) / max(int(ok.sum()), 1)
+    )
+    return out, info
+
+
+def _fits(
+    v: np.ndarray, pts: np.ndarray, tree: cKDTree, k: int, quadric: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pipeline.snap_kernels.local_fits` over the vertices in chunks (the
+    kNN arrays of a chunk are (chunk, k, 3) float64)."""
+    parts = []
     for s in range(0, len(v), _CHUNK):
         q = v[s : s + _CHUNK]
         d, idx = tree.query(q, k=k, workers=-1)
-        nb = pts[idx]  # (m, k, 3)
-        sigma = np.maximum(d[:, -1:], 1e-12) / 2.0
-        w = np.exp(-((d / sigma) ** 2) / 2.0)
-        w /= w.sum(axis=1, keepdims=True)
-        c = np.einsum("mk,mki->mi", w, nb)
-        r = nb - c[:, None, :]
-        cov = np.einsum("mk,mki,mkj->mij", w, r, r)
-        lam, vec = eigh3(np.ascontiguousarray(cov))  # compiled: LAPACK paid a call per vertex
-        n = vec[:, :, 0]
-        variation = lam[:, 0] / np.maximum(lam.sum(axis=1), 1e-300)
-        shift = np.einsum("mi,mi->m", c - q, n)
-        ok = (variation <= max_variation) & (np.abs(shift) <= max_shift)
-        out[s : s + _CHUNK][ok] = q[ok] + shift[ok, None] * n[ok]
-        moved += int(ok.sum())
-        total += float(np.abs(shift[ok]).sum())
-    info = {
-        "moved": moved,
-        "mean_shift": total / max(moved, 1),
-        "k": k,
-        "max_variation": max_variation,
-    }
-    return out, info
+        parts.append(local_fits(q, pts[idx], np.ascontiguousarray(d), quadric, RIDGE))
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))

@@ -1,0 +1,122 @@
+"""A/B of the sub-voxel snap's local fit on the same extracted meshes (EVAL.md inputs and metrics).
+
+The snap is the last geometric step of ``reconstruct`` (only the trim's face
+removal and the self-check follow it), so one reconstruction with the snap
+off per (shape, variant) is scored under every fit: no snap, the plane
+(the previous default), the quadric at the default points per fit (12, or
+24 where the 12-point fits say the points are noisy: ``pipeline.snap``) and
+the quadric at a fixed 12 and 24. Same mesh under every column, so the differences are the
+snap's alone. Prints one row per (shape, variant) and per-variant means;
+``--out`` appends JSON lines; ``--cache`` keeps the unsnapped meshes (a second
+run with the same folder only re-scores).
+
+    .venv/bin/python benchmarks/ab_snap.py --shapes libigl_truck spot --variants sparse noisy \\
+        --threads 1 --out results/ab_snap_fit.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipeline.cli.eval import _shared_data  # noqa: E402
+from pipeline.config import ReconstructConfig  # noqa: E402
+from pipeline.io import PointCloud  # noqa: E402
+from pipeline.metrics import load_gt, mesh_metrics, normalise_gt, sample_input  # noqa: E402
+from pipeline.reconstruct import reconstruct  # noqa: E402
+from pipeline.scale import is_noisy  # noqa: E402
+from pipeline.snap import snap_to_points  # noqa: E402
+
+FITS = {
+    "none": None,
+    "plane": {"fit": "plane"},
+    "quadric": {"fit": "quadric"},  # k chosen by the fits: the default
+    "quadric12": {"fit": "quadric", "k": 12},
+    "quadric24": {"fit": "quadric", "k": 24},
+}
+
+
+def unsnapped(stem: str, variant: str, cache: Path | None) -> tuple[dict, trimesh.Trimesh]:
+    """The default reconstruction with the snap off (vertices, faces, input, voxel, noise)."""
+    path = cache / f"{stem}_{variant}.npz" if cache else None
+    meshes = _shared_data() / "meshes"
+    gt_path = next(p for p in sorted(meshes.iterdir()) if p.stem == stem or p.name == stem)
+    gt, _ = normalise_gt(load_gt(gt_path))
+    if path is not None and path.exists():
+        z = np.load(path)
+        return {k: z[k] for k in ("v", "f", "pts", "h", "noise")}, gt
+    pts = sample_input(gt, variant)
+    res = reconstruct(PointCloud.from_array(pts), ReconstructConfig.from_flat({"snap": False}))
+    rep = res.report
+    data = {
+        "v": res.vertices,
+        "f": res.faces,
+        "pts": pts,
+        "h": rep["stages"]["grid"]["h"] / rep["stages"]["unit_cube"]["scale"],
+        "noise": rep["grid"]["noise"],
+    }
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **data)
+    return data, gt
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--shapes", nargs="+", required=True)
+    ap.add_argument("--variants", nargs="+", default=["clean", "noisy", "outliers", "sparse"])
+    ap.add_argument("--out", default=None, help="JSON lines file (appended)")
+    ap.add_argument("--cache", type=Path, default=None, help="folder for the unsnapped meshes")
+    ap.add_argument("--threads", type=int, default=None)
+    a = ap.parse_args()
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    rows = []
+    for stem in a.shapes:
+        for variant in a.variants:
+            data, gt = unsnapped(stem, variant, a.cache)
+            h, pts = float(data["h"]), data["pts"]
+            noisy = is_noisy(float(data["noise"]), h)
+            tree = cKDTree(pts)
+            cells = []
+            for name, opts in FITS.items():
+                v = data["v"]
+                if opts is not None:
+                    v, info = snap_to_points(
+                        v, pts, max_shift=h, fit=opts["fit"], k=opts.get("k"), tree=tree
+                    )
+                m = mesh_metrics(trimesh.Trimesh(v, data["f"], process=False), gt)
+                row = {"shape": stem, "variant": variant, "fit": name, "noisy": noisy,
+                       "k": None if opts is None else info["k"],
+                       "cd": m["cd"], "f1": m["f1_0.005"], "nc": m["nc"]}  # fmt: skip
+                rows.append(row)
+                cells.append(f"{name} {m['cd']:.4f}/{m['f1_0.005']:.3f}")
+                if a.out:
+                    with open(a.out, "a") as fh:
+                        fh.write(json.dumps(row) + "\n")
+            print(f"{stem:36s} {variant:8s} " + "  ".join(cells), flush=True)
+    print("\n| variant | fit | runs | mean CD x100 | mean F1@0.005 | mean NC |")
+    print("|---|---|---|---|---|---|")
+    for variant in a.variants:
+        for name in FITS:
+            r = [x for x in rows if x["fit"] == name and x["variant"] == variant]
+            if r:
+                print(
+                    f"| {variant} | {name} | {len(r)} | {np.mean([x['cd'] for x in r]):.4f} | "
+                    f"{np.mean([x['f1'] for x in r]):.4f} | {np.mean([x['nc'] for x in r]):.3f} |"
+                )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
