@@ -10,6 +10,7 @@ from pipeline.evaluation.report import (
     README_BEGIN,
     README_END,
     category_means,
+    peer_oracle,
     readme_section,
     update_readme,
     variant_table,
@@ -95,3 +96,28 @@ def test_readme_block_is_replaced_from_the_means(tmp_path):
     (tmp_path / "bare.md").write_text("no markers\n")
     with pytest.raises(ValueError, match="no"):
         update_readme(tmp_path / "bare.md", "x")
+
+
+def test_the_oracle_is_the_better_peer_per_shape():
+    """Issue 14's bar: per shape the peer with the lower CD (a failed peer loses),
+    its CD and F1 averaged; absent unless both peers ran on every shape."""
+    recs = [
+        _rec("a", "poisson", 0.30, 0.80),
+        _rec("a", "bpa", 0.25, 0.90),
+        _rec("b", "poisson", 0.40, 0.70),
+        _rec("b", "bpa", None, 0.0),
+    ]
+    o = peer_oracle(recs, "noisy")
+    assert o == {"cd": pytest.approx(0.325), "f1_0.005": pytest.approx(0.8), "shapes": 2}
+    assert peer_oracle(recs[:3], "noisy") is None  # b lacks ball pivoting
+    data = {
+        "meta": {
+            "command": "c", "shapes": ["a", "b"], "variants": ["noisy"],
+            "methods": ["poisson", "bpa"], "resolution": 64, "runtime_s": 1.0,
+            "machine": {}, "finished": "now",
+        },
+        "means": category_means(recs, FLOORS),
+        "records": recs,
+    }  # fmt: skip
+    row = next(ln for ln in readme_section(data, "x").splitlines() if ln.startswith("| noisy |"))
+    assert row.endswith("| 0.325 / 0.800 |")
