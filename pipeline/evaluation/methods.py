@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 _MODEL_KEYS = ("name", "sha256", "params", "trained", "weights")
+_CHECK_KEYS = ("coverage", "precision", "status", "reasons")
 
 
 @dataclass
@@ -51,7 +52,13 @@ def run_ours(
         np.asarray(res.faces, dtype=np.int64),
         timings,
         dict(report.get("counts") or {}),
-        {"model": {k: v for k, v in (report.get("model") or {}).items() if k in _MODEL_KEYS}},
+        {
+            "model": {k: v for k, v in (report.get("model") or {}).items() if k in _MODEL_KEYS},
+            # issue 14 counts a self-check coverage below 0.9 as a failure
+            "self_check": {
+                k: v for k, v in (report.get("self_check") or {}).items() if k in _CHECK_KEYS
+            },
+        },
     )
 
 

@@ -258,6 +258,28 @@ def peer_oracle(records: list[dict], variant: str) -> dict | None:
     }
 
 
+#: A self-check coverage below this counts as a failure in issue 14's bar.
+CHECK_COVERAGE = 0.9
+
+
+def self_check_line(records: list[dict]) -> str | None:
+    """How many of ours' runs the self-check flagged (``degraded``, or coverage
+    below :data:`CHECK_COVERAGE`), or None when the records predate it."""
+    ours = [r for r in records if r["method"].startswith("ours") and not r["failed"]]
+    checks = [(r.get("info") or {}).get("self_check") for r in ours]
+    if not ours or any(not c for c in checks):
+        return None
+    bad = [
+        f"{r['shape']} {r['variant']} {r['method']}"
+        for r, c in zip(ours, checks, strict=True)
+        if c.get("status") != "ok" or c.get("coverage", 0.0) < CHECK_COVERAGE
+    ]
+    return (
+        f"Ours' self-check (no GT): {len(bad)} of {len(ours)} meshes `degraded` or covering "
+        f"under {CHECK_COVERAGE:.0%} of their input" + (f" ({', '.join(bad)})." if bad else ".")
+    )
+
+
 def readme_section(data: dict, results_link: str) -> str:
     """The README's results block from a suite's report data (``write_report``'s return
     or a ``records.json``): how it was run, then per variant the all-shape means."""
@@ -305,6 +327,8 @@ def readme_section(data: dict, results_link: str) -> str:
             o = oracles[v]
             row.append(f"{_fmt(o['cd'])} / {o['f1_0.005']:.3f}")
         lines.append("| " + " | ".join(row) + " |")
+    check = self_check_line(records)
+    lines += ["", check] if check else []
     lines += [
         "",
         f"Per category, per shape, times, bar charts and previews: [{results_link}]({results_link}).",

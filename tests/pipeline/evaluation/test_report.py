@@ -12,6 +12,7 @@ from pipeline.evaluation.report import (
     category_means,
     peer_oracle,
     readme_section,
+    self_check_line,
     update_readme,
     variant_table,
     write_json,
@@ -121,3 +122,19 @@ def test_the_oracle_is_the_better_peer_per_shape():
     }  # fmt: skip
     row = next(ln for ln in readme_section(data, "x").splitlines() if ln.startswith("| noisy |"))
     assert row.endswith("| 0.325 / 0.800 |")
+
+
+def test_the_self_check_line_counts_degraded_and_low_coverage():
+    def ours(shape, status, coverage):
+        r = _rec(shape, "ours_adaptive", 0.2, 0.9)
+        r["info"] = {"self_check": {"status": status, "coverage": coverage}}
+        return r
+
+    recs = [ours("a", "ok", 0.99), ours("b", "ok", 0.85), ours("c", "degraded", 0.95)]
+    line = self_check_line(recs)
+    assert (
+        line.startswith("Ours' self-check (no GT): 2 of 3")
+        and "b noisy" in line
+        and "c noisy" in line
+    )
+    assert self_check_line(RECORDS) is None  # records from before the check was recorded
