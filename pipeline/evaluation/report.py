@@ -264,19 +264,25 @@ CHECK_COVERAGE = 0.9
 
 def self_check_line(records: list[dict]) -> str | None:
     """How many of ours' runs the self-check flagged (``degraded``, or coverage
-    below :data:`CHECK_COVERAGE`), or None when the records predate it."""
+    below :data:`CHECK_COVERAGE`) among those that recorded it, and how many
+    predate the record; None when none recorded it."""
     ours = [r for r in records if r["method"].startswith("ours") and not r["failed"]]
-    checks = [(r.get("info") or {}).get("self_check") for r in ours]
-    if not ours or any(not c for c in checks):
+    checked = [(r, (r.get("info") or {}).get("self_check")) for r in ours]
+    checked = [(r, c) for r, c in checked if c]
+    if not checked:
         return None
     bad = [
         f"{r['shape']} {r['variant']} {r['method']}"
-        for r, c in zip(ours, checks, strict=True)
+        for r, c in checked
         if c.get("status") != "ok" or c.get("coverage", 0.0) < CHECK_COVERAGE
     ]
+    unchecked = len(ours) - len(checked)
     return (
-        f"Ours' self-check (no GT): {len(bad)} of {len(ours)} meshes `degraded` or covering "
-        f"under {CHECK_COVERAGE:.0%} of their input" + (f" ({', '.join(bad)})." if bad else ".")
+        f"Ours' self-check (no GT): {len(bad)} of {len(checked)} meshes `degraded` or covering "
+        f"under {CHECK_COVERAGE:.0%} of their input"
+        + (f" ({', '.join(bad)})" if bad else "")
+        + (f"; {unchecked} more from runs that did not record it" if unchecked else "")
+        + "."
     )
 
 

@@ -138,3 +138,6 @@ def test_the_self_check_line_counts_degraded_and_low_coverage():
         and "c noisy" in line
     )
     assert self_check_line(RECORDS) is None  # records from before the check was recorded
+    old = [_rec("d", "ours_baseline", 0.2, 0.9), _rec("e", "ours_adaptive", 0.2, 0.9)]
+    assert self_check_line(old) is None
+    assert self_check_line(recs + old).endswith("; 2 more from runs that did not record it.")
