@@ -1,9 +1,12 @@
-"""Symmetric 3x3 eigenproblems, compiled: one owner for the kernels that need them.
+"""Symmetric 3x3 eigenproblems and the 6x6 SPD solve of a quadric fit, compiled:
+one owner for the kernels that need them.
 
 LAPACK's batched ``eigh`` on (m, 3, 3) arrays pays a call per matrix; a few
 cyclic Jacobi sweeps in registers solve a 3x3 to float64 precision in a
 fraction of that. Used by the network's geometric features
-(:mod:`pipeline.udf.geo_kernels`) and the sub-voxel snap (:mod:`pipeline.snap`).
+(:mod:`pipeline.udf.geo_kernels`) and the sub-voxel snap (:mod:`pipeline.snap`,
+:mod:`pipeline.snap_kernels`), both of which also fit a height quadric by
+:func:`solve_spd6`.
 Eigenvectors are defined up to sign (every caller uses them sign-free).
 """
 
@@ -48,6 +51,36 @@ def jacobi3(a: np.ndarray, vec: np.ndarray) -> None:
                     vkp, vkq = vec[k, p], vec[k, q]
                     vec[k, p] = c * vkp - s * vkq
                     vec[k, q] = s * vkp + c * vkq
+
+
+@numba.njit(cache=True, inline="always")
+def solve_spd6(m: np.ndarray, b: np.ndarray) -> bool:
+    """Solve the symmetric positive definite 6x6 ``m x = b`` in place by Cholesky
+    (``m`` becomes its factor, ``b`` the solution); False, with ``b`` untouched,
+    when ``m`` is not positive definite."""
+    for j in range(6):
+        s = m[j, j]
+        for p in range(j):
+            s -= m[j, p] * m[j, p]
+        if s <= 0.0:
+            return False
+        m[j, j] = math.sqrt(s)
+        for i in range(j + 1, 6):
+            s = m[i, j]
+            for p in range(j):
+                s -= m[i, p] * m[j, p]
+            m[i, j] = s / m[j, j]
+    for i in range(6):  # forward: L y = b
+        s = b[i]
+        for p in range(i):
+            s -= m[i, p] * b[p]
+        b[i] = s / m[i, i]
+    for i in range(5, -1, -1):  # back: L^T x = y
+        s = b[i]
+        for p in range(i + 1, 6):
+            s -= m[p, i] * b[p]
+        b[i] = s / m[i, i]
+    return True
 
 
 @numba.njit(cache=True, inline="always")

@@ -17,37 +17,7 @@ import math
 import numba
 import numpy as np
 
-from .eig3 import sorted_eig
-
-
-@numba.njit(cache=True, inline="always")
-def _solve6(m: np.ndarray, b: np.ndarray) -> bool:
-    """Solve the symmetric positive definite 6x6 ``m x = b`` in place (Cholesky;
-    ``b`` becomes x); False when ``m`` is not positive definite."""
-    n = 6
-    for j in range(n):
-        s = m[j, j]
-        for p in range(j):
-            s -= m[j, p] * m[j, p]
-        if s <= 0.0:
-            return False
-        m[j, j] = math.sqrt(s)
-        for i in range(j + 1, n):
-            s = m[i, j]
-            for p in range(j):
-                s -= m[i, p] * m[j, p]
-            m[i, j] = s / m[j, j]
-    for i in range(n):  # L y = b
-        s = b[i]
-        for p in range(i):
-            s -= m[i, p] * b[p]
-        b[i] = s / m[i, i]
-    for i in range(n - 1, -1, -1):  # L^T x = y
-        s = b[i]
-        for p in range(i + 1, n):
-            s -= m[p, i] * b[p]
-        b[i] = s / m[i, i]
-    return True
+from .eig3 import solve_spd6, sorted_eig
 
 
 @numba.njit(cache=True, nogil=True)
@@ -167,7 +137,7 @@ def local_fits(
             mat[p, p] += 1e-12
         for p in range(3):
             mat[p, p] += ridge
-        if not _solve6(mat, rhs):
+        if not solve_spd6(mat, rhs):
             continue
         shift[r] = (
             rhs[0] * xv * xv

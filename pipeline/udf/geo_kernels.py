@@ -21,6 +21,7 @@ import math
 import numba
 import numpy as np
 
+from pipeline.eig3 import solve_spd6 as _solve_spd6
 from pipeline.eig3 import sorted_eig as _sorted_eig
 
 
@@ -133,34 +134,12 @@ def geometric_features(
         for j in range(6):
             for kk in range(j):
                 ata[j, kk] = ata[kk, j]
-        # Cholesky solve (ata is SPD: a Gram matrix + 1e-5 I)
-        ok = True
-        for j in range(6):
-            s = ata[j, j]
-            for kk in range(j):
-                s -= ata[j, kk] * ata[j, kk]
-            if s <= 0.0:
-                ok = False
-                break
-            ata[j, j] = math.sqrt(s)
-            for i in range(j + 1, 6):
-                s = ata[i, j]
-                for kk in range(j):
-                    s -= ata[i, kk] * ata[j, kk]
-                ata[i, j] = s / ata[j, j]
+        # Cholesky solve (ata is SPD: a Gram matrix + 1e-5 I); zero where it is not
         for i in range(6):
-            coef[i] = 0.0
-        if ok:
-            for i in range(6):  # forward: L y = rhs
-                s = rhs[i]
-                for kk in range(i):
-                    s -= ata[i, kk] * coef[kk]
-                coef[i] = s / ata[i, i]
-            for i in range(5, -1, -1):  # back: L^T x = y
-                s = coef[i]
-                for kk in range(i + 1, 6):
-                    s -= ata[kk, i] * coef[kk]
-                coef[i] = s / ata[i, i]
+            coef[i] = rhs[i]
+        if not _solve_spd6(ata, coef):
+            for i in range(6):
+                coef[i] = 0.0
         resid = 0.0
         for i in range(ns):
             w = float(m[r, i])
