@@ -15,7 +15,9 @@ handed to the extractor.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from itertools import product
 
@@ -23,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import check_resolution
+from .neighbour_kernels import CellIndex, gather_sorted
 
 __all__ = [
     "Grid",
@@ -31,6 +34,7 @@ __all__ = [
     "near_surface_neighbours",
     "point_scales",
     "gather_neighbours",
+    "gather_neighbours_tree",
     "refinement_sites",
 ]
 
@@ -389,11 +393,11 @@ def gather_neighbours(
 ) -> Neighbours:
     """The ``k`` nearest points within ``radius`` of each query, sorted.
 
-    One kNN query with an upper bound is as fast as a ball query on scipy and
-    returns fixed-size arrays (no Python lists). It runs first with a small cap
-    (64) and again with ``k`` only for the lists that came back full, so the
-    (m, k) result arrays stay small on ordinary densities; columns past the
-    largest count are trimmed.
+    The tree's points binned on a cell grid (:mod:`pipeline.neighbour_kernels`,
+    cached for the last tree and cell size) are scanned by one compiled loop per
+    core; where that table would be too large (a radius tiny against the
+    cloud's extent) the tree answers (:func:`gather_neighbours_tree`, the
+    reference). Columns past the largest count are trimmed.
 
     Parameters
     ----------
@@ -402,11 +406,79 @@ def gather_neighbours(
     radius : float
     k : int
         The gather cap (the patch size K is subsampled from these).
+    workers : int
+        Threads (-1: every core this process may use).
 
     Returns
     -------
     Neighbours
     """
+    queries = np.ascontiguousarray(queries, dtype=np.float64)
+    m = len(queries)
+    k = int(min(k, max(tree.n, 1)))
+    ub = radius * (1 + 1e-6)
+    cells = _cell_index(tree, ub) if m and tree.n else None
+    if cells is None or cells.crowded(ub):
+        return gather_neighbours_tree(tree, queries, radius=radius, k=k, workers=workers)
+    reach = cells.reach(ub)
+    # the lists' width from a sample (writing k columns for lists of 40 points
+    # would cost more than the search); the few longer lists are searched again
+    sample = queries[:: max(1, m // 512)]
+    _, _, c = _gather_cells(cells, reach, sample, ub, k, tree.n, 1)
+    width = int(min(k, max(8, 1.5 * c.max())))
+    index, dist, count = _gather_cells(cells, reach, queries, ub, width, tree.n, workers)
+    long = np.flatnonzero(count > width)
+    if len(long):
+        i2, d2, _ = _gather_cells(cells, reach, queries[long], ub, k, tree.n, workers)
+        g = int(min(count.max(), k))
+        index = np.pad(index, ((0, 0), (0, g - width)), constant_values=tree.n)
+        dist = np.pad(dist, ((0, 0), (0, g - width)), constant_values=np.inf)
+        index[long], dist[long] = i2[:, :g], d2[:, :g]
+    return Neighbours(index, dist, count >= k).trim()
+
+
+def _gather_cells(
+    cells: CellIndex,
+    reach: int,
+    queries: np.ndarray,
+    radius: float,
+    width: int,
+    sentinel: int,
+    workers: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pipeline.neighbour_kernels.gather_sorted` over ``workers`` threads."""
+    m = len(queries)
+    index = np.empty((m, width), dtype=np.int32)
+    dist = np.empty((m, width), dtype=np.float32)
+    count = np.empty(m, dtype=np.int64)
+    cut = np.linspace(0, m, max(1, min(_n_workers(workers), m // 2048)) + 1).astype(int)
+
+    def part(i: int) -> None:
+        sl = slice(cut[i], cut[i + 1])
+        gather_sorted(
+            cells.points, cells.order, cells.start, cells.lo, cells.cell, cells.n,
+            reach, queries[sl], radius, width, sentinel, index[sl], dist[sl], count[sl],
+        )  # fmt: skip
+
+    if len(cut) == 2:
+        part(0)
+    else:
+        with ThreadPoolExecutor(len(cut) - 1) as pool:
+            list(pool.map(part, range(len(cut) - 1)))
+    return index, dist, count
+
+
+def gather_neighbours_tree(
+    tree: cKDTree,
+    queries: np.ndarray,
+    *,
+    radius: float,
+    k: int = 256,
+    workers: int = -1,
+) -> Neighbours:
+    """:func:`gather_neighbours` by cKDTree: one kNN query with an upper bound,
+    first with a small cap (64) and again with ``k`` only for the lists that came
+    back full, so the (m, k) result arrays stay small on ordinary densities."""
     queries = np.asarray(queries, dtype=np.float64)
     m = len(queries)
     k = int(min(k, max(tree.n, 1)))
@@ -429,6 +501,32 @@ def gather_neighbours(
         index[full] = i[:, :g]
     counts = np.isfinite(dist).sum(axis=1)
     return Neighbours(index, dist, counts >= k).trim()
+
+
+#: The last cell index built: (tree, cell side, index); a run asks for one tree.
+_LAST_CELLS: tuple[cKDTree, float, CellIndex | None] | None = None
+
+
+def _cell_index(tree: cKDTree, radius: float) -> CellIndex | None:
+    """The cell index of ``tree``'s points for ``radius`` (cached), or None."""
+    global _LAST_CELLS
+    cell = CellIndex.cell_for(radius)
+    last = _LAST_CELLS
+    if last is not None and last[0] is tree and last[1] == cell:
+        return last[2]
+    cells = CellIndex.build(tree.data, cell)
+    _LAST_CELLS = (tree, cell, cells)
+    return cells
+
+
+def _n_workers(workers: int) -> int:
+    """Threads for ``workers`` (-1: the cores this process may run on)."""
+    if workers > 0:
+        return workers
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def refinement_sites(

@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from pipeline.neighbour_kernels import CellIndex
 from pipeline.queries import (
     Grid,
     gather_neighbours,
+    gather_neighbours_tree,
     near_surface_neighbours,
     near_surface_sites,
     refinement_sites,
@@ -105,3 +107,32 @@ def test_refinement_at_the_border_and_diagonal():
     assert len(diag) == 2 * 26 - 1  # one shared cell centre
     with pytest.raises(ValueError, match="coarse"):
         refinement_sites(g, g.flat(np.array([[1, 2, 2]])))
+
+
+@pytest.mark.parametrize(
+    "radius, k",
+    [(0.02, 256), (0.05, 256), (0.05, 20), (0.004, 64), (0.5, 64)],  # crowded: the tree
+)
+def test_cell_gather_matches_the_tree(radius, k):
+    """The compiled cell-grid search returns the tree's lists: same points in the
+    same order, same float32 distances, same truncation flags, same width."""
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(20000, 3))
+    pts = 0.4 * pts / np.linalg.norm(pts, axis=1, keepdims=True)  # a sphere
+    tree = cKDTree(pts)
+    q = np.concatenate(
+        [pts[rng.integers(0, len(pts), 6000)] + rng.normal(0, 0.02, (6000, 3)), [[5.0, 5, 5]]]
+    )  # and one query far from everything
+    got = gather_neighbours(tree, q, radius=radius, k=k)
+    ref = gather_neighbours_tree(tree, q, radius=radius, k=k)
+    np.testing.assert_array_equal(got.index, ref.index)
+    np.testing.assert_array_equal(got.dist, ref.dist)
+    np.testing.assert_array_equal(got.truncated, ref.truncated)
+    assert np.isinf(got.dist[-1]).all() and (got.index[-1] == len(pts)).all()
+
+
+def test_cell_index_falls_back_where_its_table_would_be_huge():
+    pts = np.array([[0.0, 0, 0], [1000.0, 0, 0]])  # two points 1000 radii apart
+    assert CellIndex.build(pts, CellIndex.cell_for(0.01)) is None
+    nb = gather_neighbours(cKDTree(pts), pts, radius=0.01, k=4)
+    np.testing.assert_array_equal(nb.index[:, 0], [0, 1])
