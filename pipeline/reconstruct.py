@@ -657,9 +657,10 @@ def reconstruct(
 
     t = time.perf_counter()
     norm = _normalise(pc, cfg, unit)
-    data = estimate_scale(
-        norm.points, tree=norm.tree
-    )  # the scan's own spacing and noise, unit-cube units
+    # the scan's own spacing and noise (unit-cube units), and whether it had strays
+    data = dataclasses.replace(
+        estimate_scale(norm.points, tree=norm.tree), strays=norm.n_outliers > 0
+    )
     run_cfg, grid_choice = _choose_grid(cfg, data)
     tiled = None if unit is not None else _choose_tiling(cfg, data, norm, pc)
     timings["normalise"] = time.perf_counter() - t

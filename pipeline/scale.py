@@ -25,7 +25,9 @@ __all__ = [
     "DataScale",
     "MIN_AUTO_RESOLUTION",
     "NOISY_FRACTION",
+    "NOISE_RATIO",
     "SPACING_K",
+    "STRAYS_NOISE_RATIO",
     "estimate_scale",
     "is_noisy",
     "is_sparse",
@@ -36,7 +38,15 @@ __all__ = [
 #: 50k-point clouds have spacing 1.2-2.6 h at 256, its 10k-point ones 2.8-5.9 h.
 SPACING_RATIO = 2.0
 #: h >= NOISE_RATIO x the noise: a voxel finer than the noise resolves the noise.
-NOISE_RATIO = 2.5
+#: 3.0 on the 8 dev shapes' EVAL ``noisy`` clouds against 2.5 (session 11,
+#: ``results/ab_noise_ratio30.jsonl``): mean CD x100 0.2691 -> 0.2685, lower on
+#: 6 of 8, 26 % fewer network evaluations.
+NOISE_RATIO = 3.0
+#: The same where the outlier step dropped strays (:attr:`DataScale.strays`): at
+#: 3.0 the EVAL ``outliers`` clouds lost on 5 of 7 shapes (the cube without
+#: bottom 0.402 -> 0.493, abc 0.338 -> 0.348): a cloud that had strays keeps
+#: some the step could not tell from the surface, and the finer voxel holds.
+STRAYS_NOISE_RATIO = 2.5
 #: The coarsest grid "auto" picks (finer detail than this is always there).
 MIN_AUTO_RESOLUTION = 96
 #: The spacing is the median distance to the SPACING_K-th nearest point: the 4th,
@@ -78,16 +88,20 @@ def is_sparse(spacing: float, voxel: float) -> bool:
 @dataclass(frozen=True)
 class DataScale:
     """Spacing (median distance to the 4th nearest point) and noise (median
-    deviation from the local plane of the 16 nearest) of a unit-cube cloud."""
+    deviation from the local plane of the 16 nearest) of a unit-cube cloud, and
+    whether the outlier step dropped strays from it (which keeps the finer
+    voxel of :data:`STRAYS_NOISE_RATIO`)."""
 
     spacing: float
     noise: float
+    strays: bool = False
 
     def voxel(self) -> tuple[float, str]:
         """The finest voxel this data supports (unit-cube units) and what sets
-        it ("spacing" or "noise"): ``max(spacing / SPACING_RATIO, NOISE_RATIO x noise)``."""
+        it ("spacing" or "noise"): ``max(spacing / SPACING_RATIO, NOISE_RATIO x noise)``
+        (:data:`STRAYS_NOISE_RATIO` where strays were dropped)."""
         h_spacing = self.spacing / SPACING_RATIO
-        h_noise = NOISE_RATIO * self.noise
+        h_noise = (STRAYS_NOISE_RATIO if self.strays else NOISE_RATIO) * self.noise
         return max(h_spacing, h_noise), "noise" if h_noise > h_spacing else "spacing"
 
     def resolution(self, maximum: int) -> tuple[int, str]:
@@ -106,8 +120,8 @@ class DataScale:
             why = f"the {which}: voxel >= {h:.4g} (spacing {self.spacing:.4g}, noise {self.noise:.4g})"
         return res, why
 
-    def as_dict(self) -> dict[str, float]:
-        return {"spacing": self.spacing, "noise": self.noise}
+    def as_dict(self) -> dict[str, float | bool]:
+        return {"spacing": self.spacing, "noise": self.noise, "strays": self.strays}
 
 
 def point_spacing(points: np.ndarray, *, sample: int | None = 20_000, seed: int = 0) -> float:

@@ -8,7 +8,13 @@ from scipy.spatial import cKDTree
 
 from pipeline.config import ReconstructConfig
 from pipeline.queries import Grid, near_surface_neighbours, point_scales
-from pipeline.scale import MIN_AUTO_RESOLUTION, DataScale, estimate_scale
+from pipeline.scale import (
+    MIN_AUTO_RESOLUTION,
+    NOISE_RATIO,
+    STRAYS_NOISE_RATIO,
+    DataScale,
+    estimate_scale,
+)
 
 
 def _plane(n: int, seed: int = 0, noise: float = 0.0) -> np.ndarray:
@@ -40,6 +46,17 @@ def test_auto_grid_is_coarser_for_sparse_and_noisy_data_and_says_why():
     g = Grid.for_resolution(sparse)
     assert g.h == pytest.approx(h, rel=0.05)
     assert DataScale(spacing=1.0, noise=0.0).resolution(256)[0] == MIN_AUTO_RESOLUTION
+
+
+def test_noise_voxel_is_finer_where_strays_were_dropped():
+    """Voxel >= NOISE_RATIO x noise, STRAYS_NOISE_RATIO x noise where the outlier
+    step dropped strays: the same noise gives a finer grid on such a cloud."""
+    plain = DataScale(spacing=0.002, noise=0.0016)
+    strays = DataScale(spacing=0.002, noise=0.0016, strays=True)
+    assert plain.voxel() == (pytest.approx(NOISE_RATIO * 0.0016), "noise")
+    assert strays.voxel() == (pytest.approx(STRAYS_NOISE_RATIO * 0.0016), "noise")
+    assert STRAYS_NOISE_RATIO < NOISE_RATIO
+    assert strays.resolution(256)[0] > plain.resolution(256)[0]
 
 
 def test_data_scale_keeps_the_thin_half_of_a_density_step():
