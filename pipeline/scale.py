@@ -43,7 +43,7 @@ SPACING_RATIO = 2.0
 #: 6 of 8, 26 % fewer network evaluations.
 NOISE_RATIO = 3.0
 #: The same where the outlier step dropped strays (:attr:`DataScale.strays`): at
-#: 3.0 the EVAL ``outliers`` clouds lost on 5 of 7 shapes (the cube without
+#: 3.0 the EVAL ``outliers`` clouds lost on 6 of 8 shapes (the cube without
 #: bottom 0.402 -> 0.493, abc 0.338 -> 0.348): a cloud that had strays keeps
 #: some the step could not tell from the surface, and the finer voxel holds.
 STRAYS_NOISE_RATIO = 2.5

@@ -285,14 +285,14 @@ def points_uncovered(
     used = np.unique(faces.ravel()) if len(faces) else np.zeros(0, np.int64)
     if len(used) == 0:
         return np.ones(len(points), dtype=bool)
-    d, _ = cKDTree(vertices[used]).query(points, k=1, distance_upper_bound=tol)
+    d, _ = cKDTree(vertices[used]).query(points, k=1, distance_upper_bound=tol, workers=-1)
     return ~np.isfinite(d)
 
 
 def nearest_face(cen: np.ndarray, points: np.ndarray, tol: float) -> np.ndarray:
     """Per point, the index of the nearest face centroid within ``tol`` + 1 voxel
     (the cover lies up to about a voxel off the data), -1 beyond."""
-    d, i = cKDTree(cen).query(points, k=1, distance_upper_bound=tol + 1.0)
+    d, i = cKDTree(cen).query(points, k=1, distance_upper_bound=tol + 1.0, workers=-1)
     return np.where(np.isfinite(d), i, -1)
 
 

@@ -415,7 +415,7 @@ def _restore_supported(
     if len(lost) < min_support or len(dropped) == 0:
         return faces, 0
     cen = x[dropped].mean(axis=1)
-    d, _ = cKDTree(lost).query(cen, k=1, distance_upper_bound=tol + 1.0)
+    d, _ = cKDTree(lost).query(cen, k=1, distance_upper_bound=tol + 1.0, workers=-1)
     near = dropped[np.isfinite(d)]
     if len(near) == 0:
         return faces, 0
