@@ -6,7 +6,7 @@ rough at the voxel scale, the double cover tears and the cut fails (issue 14:
 every catastrophic case at 256 held at 128). With ``resolution = "auto"`` the
 grid follows the data instead: the voxel is at least ``spacing / SPACING_RATIO``
 (about the 256 grid on a 50k-point unit-cube scan) and at least
-``NOISE_RATIO`` x the noise, between :data:`MIN_AUTO_RESOLUTION` and the
+2.5-3 x the noise (:data:`NOISE_RATIO`), between :data:`MIN_AUTO_RESOLUTION` and the
 configured maximum. The chosen grid and the reason go into the report.
 
 All lengths here are in unit-cube units (:mod:`pipeline.normalise`).
@@ -37,16 +37,20 @@ __all__ = [
 #: Points per voxel edge: h >= spacing / SPACING_RATIO. The dev suite's clean
 #: 50k-point clouds have spacing 1.2-2.6 h at 256, its 10k-point ones 2.8-5.9 h.
 SPACING_RATIO = 2.0
-#: h >= NOISE_RATIO x the noise: a voxel finer than the noise resolves the noise.
-#: 3.0 on the 8 dev shapes' EVAL ``noisy`` clouds against 2.5 (session 11,
-#: ``results/ab_noise_ratio30.jsonl``): mean CD x100 0.2691 -> 0.2685, lower on
-#: 6 of 8, 26 % fewer network evaluations.
-NOISE_RATIO = 3.0
-#: The same where the outlier step dropped strays (:attr:`DataScale.strays`): at
-#: 3.0 the EVAL ``outliers`` clouds lost on 6 of 8 shapes (the cube without
-#: bottom 0.402 -> 0.493, abc 0.338 -> 0.348): a cloud that had strays keeps
-#: some the step could not tell from the surface, and the finer voxel holds.
+#: h >= STRAYS_NOISE_RATIO x the noise: a voxel finer than the noise resolves the
+#: noise. Where that bound, not the spacing, sets the grid (and the outlier step
+#: found no strays) the voxel is NOISE_RATIO x the noise instead: on the 8 dev
+#: shapes' EVAL ``noisy`` clouds 3.0 against 2.5 gave mean CD x100 0.2691 ->
+#: 0.2685, lower on 6 of 8, with 26 % fewer network evaluations (session 11,
+#: ``results/ab_noise_ratio30.jsonl``). On the ``outliers`` clouds 3.0 lost on 6
+#: of 8 shapes (the cube without bottom 0.402 -> 0.493): a cloud that had strays
+#: keeps some the step could not tell from the surface, and the finer voxel
+#: holds. Where the spacing sets the grid nothing changes: on a sparse cloud the
+#: plane-fit "noise" is mostly curvature (the 10k-point truck: 0.18 x spacing),
+#: and 3.0 x it would take over from the spacing there (truck 136 -> 128, CD
+#: 0.393 -> 0.399).
 STRAYS_NOISE_RATIO = 2.5
+NOISE_RATIO = 3.0
 #: The coarsest grid "auto" picks (finer detail than this is always there).
 MIN_AUTO_RESOLUTION = 96
 #: The spacing is the median distance to the SPACING_K-th nearest point: the 4th,
@@ -98,11 +102,14 @@ class DataScale:
 
     def voxel(self) -> tuple[float, str]:
         """The finest voxel this data supports (unit-cube units) and what sets
-        it ("spacing" or "noise"): ``max(spacing / SPACING_RATIO, NOISE_RATIO x noise)``
-        (:data:`STRAYS_NOISE_RATIO` where strays were dropped)."""
+        it ("spacing" or "noise"): ``max(spacing / SPACING_RATIO, STRAYS_NOISE_RATIO x
+        noise)``, and ``NOISE_RATIO x noise`` where the noise sets it on a cloud
+        without strays (see :data:`NOISE_RATIO`)."""
         h_spacing = self.spacing / SPACING_RATIO
-        h_noise = (STRAYS_NOISE_RATIO if self.strays else NOISE_RATIO) * self.noise
-        return max(h_spacing, h_noise), "noise" if h_noise > h_spacing else "spacing"
+        h_noise = STRAYS_NOISE_RATIO * self.noise
+        if h_noise <= h_spacing:
+            return h_spacing, "spacing"
+        return (h_noise if self.strays else NOISE_RATIO * self.noise), "noise"
 
     def resolution(self, maximum: int) -> tuple[int, str]:
         """The grid this data supports, at most ``maximum``, and why."""

@@ -49,14 +49,18 @@ def test_auto_grid_is_coarser_for_sparse_and_noisy_data_and_says_why():
 
 
 def test_noise_voxel_is_finer_where_strays_were_dropped():
-    """Voxel >= NOISE_RATIO x noise, STRAYS_NOISE_RATIO x noise where the outlier
-    step dropped strays: the same noise gives a finer grid on such a cloud."""
+    """Where the noise sets the grid the voxel is NOISE_RATIO x noise, and
+    STRAYS_NOISE_RATIO x noise where the outlier step dropped strays: the same
+    noise gives a finer grid on such a cloud."""
     plain = DataScale(spacing=0.002, noise=0.0016)
     strays = DataScale(spacing=0.002, noise=0.0016, strays=True)
     assert plain.voxel() == (pytest.approx(NOISE_RATIO * 0.0016), "noise")
     assert strays.voxel() == (pytest.approx(STRAYS_NOISE_RATIO * 0.0016), "noise")
     assert STRAYS_NOISE_RATIO < NOISE_RATIO
     assert strays.resolution(256)[0] > plain.resolution(256)[0]
+    # where the spacing sets the grid at 2.5 x noise, 3 x noise does not take over
+    sparse = DataScale(spacing=0.02, noise=0.0036)  # 2.5 n = 0.009 < 0.01 < 3 n
+    assert sparse.voxel() == (pytest.approx(0.01), "spacing")
 
 
 def test_data_scale_keeps_the_thin_half_of_a_density_step():
