@@ -339,6 +339,13 @@ class RadiusConfig:
         "r0 s(sigma): there sigma ranks the noise, and s_min patches hold more noise than the "
         "network was trained on; false: the paper's s(sigma) always",
     )
+    shrink_only_sparse: bool = _opt(
+        True,
+        "the paper's smaller radius on curved patches (s < 1, down to s_min) only on clouds "
+        "as sparse as their grid (spacing >= 1.9 voxels, pipeline.scale.is_sparse), where it "
+        "keeps close layers apart; on denser clouds s >= 1 (16 EVAL clean clouds: mean CD "
+        "x100 0.2296 -> 0.2286, the truck 0.291 -> 0.281); false: the paper's s(sigma) always",
+    )
     noisy_padding: NoisyPadding = _opt(
         NoisyPadding.STRAYS,
         "padding of short patches on noisy data (noise >= 0.2 voxel): 'strays' (the "
@@ -363,6 +370,8 @@ class RadiusConfig:
         object.__setattr__(self, "sigma_rule", _enum(SigmaRule, "sigma_rule", self.sigma_rule))
         if not isinstance(self.uniform_when_noisy, bool):
             _fail("uniform_when_noisy", self.uniform_when_noisy, "true or false")
+        if not isinstance(self.shrink_only_sparse, bool):
+            _fail("shrink_only_sparse", self.shrink_only_sparse, "true or false")
         object.__setattr__(
             self, "noisy_padding", _enum(NoisyPadding, "noisy_padding", self.noisy_padding)
         )

@@ -44,7 +44,7 @@ from .queries import (
     refinement_sites,
 )
 from .radius import RadiusSchedule, fit_schedule
-from .scale import is_noisy
+from .scale import is_noisy, is_sparse
 
 __all__ = [
     "CHUNK",
@@ -199,6 +199,7 @@ def _adaptive(
     cfg: ReconstructConfig,
     noise: float,
     strays: bool,
+    spacing: float,
 ) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
     coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
@@ -206,8 +207,12 @@ def _adaptive(
     sched = _schedule(sigma, cfg)
     noisy = is_noisy(noise, grid.h)
     uniform = cfg.radius.uniform_when_noisy and noisy
+    sparse = is_sparse(spacing, grid.h)
+    no_shrink = not uniform and cfg.radius.shrink_only_sparse and not sparse
     if uniform:  # sigma ranks the noise here (pipeline.scale.is_noisy): s = 1
         sched = dataclasses.replace(sched, s_max=1.0, s_min=1.0)
+    elif no_shrink:  # a dense cloud: curved patches keep r0 (docs/adaptive.md, session 11)
+        sched = dataclasses.replace(sched, s_min=1.0)
     # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
     # below the radius that still averages the data's noise (issue 14)
     floor = _noise_floor(cfg, noise)
@@ -255,6 +260,7 @@ def _adaptive(
         "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
         "sigma_rule": cfg.radius.sigma_rule.value,
         "uniform_radius": bool(uniform),
+        "curved_shrink": not (uniform or no_shrink),
         # the noise taken off sigma's eigenvalues (radius schedule, refinement test)
         "sigma_noise_taken_off": dict(
             zip(("radius", "refine"), _sigma_noises(cfg, noise), strict=True)
@@ -367,10 +373,12 @@ def plan_queries(
     *,
     noise: float = 0.0,
     strays: bool = False,
+    spacing: float = 0.0,
 ) -> QueryPlan:
     """The query plan of ``config.mode`` for unit-cube points ``pts`` whose noise
-    (:class:`pipeline.scale.DataScale`, unit-cube units) is ``noise``; ``strays``:
-    the outlier step dropped points from them (the 'strays' padding rule).
+    and point spacing (:class:`pipeline.scale.DataScale`, unit-cube units) are
+    ``noise`` and ``spacing``; ``strays``: the outlier step dropped points from
+    them (the 'strays' padding rule).
 
     Raises
     ------
@@ -379,5 +387,5 @@ def plan_queries(
         while streaming and ends with no evaluated query instead).
     """
     if config.mode is Mode.ADAPTIVE:
-        return _adaptive(pts, tree, grid, config, noise, strays)
+        return _adaptive(pts, tree, grid, config, noise, strays, spacing)
     return _baseline(pts, tree, grid, config, noise)  # centroid padding: strays moot

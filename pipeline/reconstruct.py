@@ -331,7 +331,13 @@ def _mesh_on_grid(
     t = time.perf_counter()
     grid = Grid.for_resolution(cfg.resolution)
     plan = plan_queries(
-        norm.points, norm.tree, grid, cfg, noise=data.noise, strays=norm.n_outliers > 0
+        norm.points,
+        norm.tree,
+        grid,
+        cfg,
+        noise=data.noise,
+        strays=norm.n_outliers > 0,
+        spacing=data.spacing,
     )
     plan_time = time.perf_counter() - t
     prog("patch", 1.0)

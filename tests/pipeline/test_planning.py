@@ -87,3 +87,26 @@ def test_noisy_padding_rules():
         clean, _coarse_duplicates(ReconstructConfig.from_flat(**base), pts, noise=0.0)
     )
     assert clean.any()
+
+
+def test_curved_patches_shrink_only_on_sparse_clouds():
+    """The paper's s < 1 on curved patches applies where the cloud is as sparse
+    as its grid; on a denser cloud no patch radius falls below r0, unless the
+    paper's rule is asked for (``shrink_only_sparse`` false)."""
+    pts = _noisy_sheet(noise=0.0)
+    cfg = ReconstructConfig.from_flat(resolution=96, outliers="off", scale_k=0)
+    grid, tree = Grid.for_resolution(cfg.resolution), cKDTree(pts)
+    r0 = cfg.r0
+
+    def radii(c: ReconstructConfig, spacing: float) -> tuple[np.ndarray, dict]:
+        plan = plan_queries(pts, tree, grid, c, spacing=spacing)
+        return np.concatenate([ch[2] for ch in plan.chunks()]), plan.stages
+
+    dense, st_dense = radii(cfg, 0.5 * grid.h)
+    sparse, st_sparse = radii(cfg, 2.0 * grid.h)
+    paper, st_paper = radii(cfg.replace(shrink_only_sparse=False), 0.5 * grid.h)
+    assert dense.min() >= r0 * (1 - 1e-9) and not st_dense["curved_shrink"]
+    assert sparse.min() < 0.9 * r0 and st_sparse["curved_shrink"]
+    assert paper.min() < 0.9 * r0 and st_paper["curved_shrink"]
+    np.testing.assert_array_equal(sparse, paper)  # the same schedule, the paper's
+    assert dense.max() == pytest.approx(paper.max())  # flat patches still grow
