@@ -215,7 +215,7 @@ def _run(args: argparse.Namespace) -> int:
 
     def produce() -> dict:
         cfg.validate()
-        if args.report_only and args.merge and not (out / "records.json").exists():
+        if args.report_only and args.merge:  # the runs named, never a stale merge in out
             return _merged(cfg, {"records": [], "floors": {}}, args.merge)
         if args.report_only:
             rec = load_records(out / "records.json")

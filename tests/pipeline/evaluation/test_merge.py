@@ -39,3 +39,22 @@ def test_merge_unions_split_runs_and_takes_only_the_named_methods(tmp_path):
     assert all(r["cd"] != 99.0 for r in merged)
     assert len(keys) == len(merged)  # one record per (variant, shape, method)
     assert (out / "table_noisy.md").is_file() and (out / "table_sparse.md").is_file()
+
+
+def test_merge_into_an_existing_report_uses_the_runs_named(tmp_path):
+    """A second --report-only --merge into the same folder merges what it names,
+    not the records the first merge left there."""
+    data = json.loads(PRODUCT.read_text())
+    ours = [r for r in data["records"] if r["method"].startswith("ours")]
+    noisy = [r for r in ours if r["variant"] == "noisy"]
+    better = [dict(r, cd=r["cd"] / 2) for r in noisy[:1]]
+    a = _write(tmp_path / "a.json", data, noisy)
+    b = _write(tmp_path / "b.json", data, better)
+    out = tmp_path / "merged"
+    base = ["eval", "--suite", "product", "--out", str(out), "--report-only", "--merge"]
+    assert main([*base, str(a)]) == 0
+    assert main([*base, str(b), str(a)]) == 0
+    merged = load_records(out / "records.json")["records"]
+    key = (better[0]["shape"], better[0]["method"])
+    got = next(r for r in merged if (r["shape"], r["method"]) == key and r["variant"] == "noisy")
+    assert got["cd"] == better[0]["cd"]
