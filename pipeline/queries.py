@@ -34,7 +34,6 @@ __all__ = [
     "near_surface_neighbours",
     "point_scales",
     "gather_neighbours",
-    "gather_neighbours_tree",
     "refinement_sites",
 ]
 
@@ -390,14 +389,16 @@ def gather_neighbours(
     radius: float,
     k: int = 256,
     workers: int = -1,
+    search: str = "auto",
 ) -> Neighbours:
     """The ``k`` nearest points within ``radius`` of each query, sorted.
 
     The tree's points binned on a cell grid (:mod:`pipeline.neighbour_kernels`,
     cached for the last tree and cell size) are scanned by one compiled loop per
     core; where that table would be too large (a radius tiny against the
-    cloud's extent) the tree answers (:func:`gather_neighbours_tree`, the
-    reference). Columns past the largest count are trimmed.
+    cloud's extent) or crowded, and with ``search="tree"`` (the reference), the
+    tree answers (:func:`_gather_tree`). Columns past the largest count are
+    trimmed.
 
     Parameters
     ----------
@@ -408,6 +409,8 @@ def gather_neighbours(
         The gather cap (the patch size K is subsampled from these).
     workers : int
         Threads (-1: every core this process may use).
+    search : {"auto", "tree"}
+        The cell grid where it pays, or always the tree.
 
     Returns
     -------
@@ -417,9 +420,11 @@ def gather_neighbours(
     m = len(queries)
     k = int(min(k, max(tree.n, 1)))
     ub = radius * (1 + 1e-6)
-    cells = _cell_index(tree, ub) if m and tree.n else None
+    if search not in ("auto", "tree"):
+        raise ValueError(f"search must be 'auto' or 'tree', got {search!r}")
+    cells = _cell_index(tree, ub) if m and tree.n and search == "auto" else None
     if cells is None or cells.crowded(ub):
-        return gather_neighbours_tree(tree, queries, radius=radius, k=k, workers=workers)
+        return _gather_tree(tree, queries, ub, k, workers)
     reach = cells.reach(ub)
     # the lists' width from a sample (writing k columns for lists of 40 points
     # would cost more than the search); the few longer lists are searched again
@@ -468,22 +473,13 @@ def _gather_cells(
     return index, dist, count
 
 
-def gather_neighbours_tree(
-    tree: cKDTree,
-    queries: np.ndarray,
-    *,
-    radius: float,
-    k: int = 256,
-    workers: int = -1,
-) -> Neighbours:
-    """:func:`gather_neighbours` by cKDTree: one kNN query with an upper bound,
-    first with a small cap (64) and again with ``k`` only for the lists that came
-    back full, so the (m, k) result arrays stay small on ordinary densities."""
-    queries = np.asarray(queries, dtype=np.float64)
+def _gather_tree(tree: cKDTree, queries: np.ndarray, ub: float, k: int, workers: int) -> Neighbours:
+    """:func:`gather_neighbours` by cKDTree (``ub``: the radius with its slack,
+    ``k`` already capped): one kNN query with an upper bound, first with a small
+    cap (64) and again with ``k`` only for the lists that came back full, so the
+    (m, k) result arrays stay small on ordinary densities."""
     m = len(queries)
-    k = int(min(k, max(tree.n, 1)))
     first = min(k, _FIRST_K)
-    ub = radius * (1 + 1e-6)
     index = np.full((m, first), tree.n, dtype=np.int32)
     dist = np.full((m, first), np.inf, dtype=np.float32)
     for start in range(0, m, _CHUNK):

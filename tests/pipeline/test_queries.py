@@ -8,7 +8,6 @@ from pipeline.neighbour_kernels import CellIndex
 from pipeline.queries import (
     Grid,
     gather_neighbours,
-    gather_neighbours_tree,
     near_surface_neighbours,
     near_surface_sites,
     refinement_sites,
@@ -124,7 +123,7 @@ def test_cell_gather_matches_the_tree(radius, k):
         [pts[rng.integers(0, len(pts), 6000)] + rng.normal(0, 0.02, (6000, 3)), [[5.0, 5, 5]]]
     )  # and one query far from everything
     got = gather_neighbours(tree, q, radius=radius, k=k)
-    ref = gather_neighbours_tree(tree, q, radius=radius, k=k)
+    ref = gather_neighbours(tree, q, radius=radius, k=k, search="tree")
     np.testing.assert_array_equal(got.index, ref.index)
     np.testing.assert_array_equal(got.dist, ref.dist)
     np.testing.assert_array_equal(got.truncated, ref.truncated)
