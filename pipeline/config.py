@@ -340,11 +340,12 @@ class RadiusConfig:
         "network was trained on; false: the paper's s(sigma) always",
     )
     shrink_only_sparse: bool = _opt(
-        True,
+        False,
         "the paper's smaller radius on curved patches (s < 1, down to s_min) only on clouds "
-        "as sparse as their grid (spacing >= 1.9 voxels, pipeline.scale.is_sparse), where it "
-        "keeps close layers apart; on denser clouds s >= 1 (16 EVAL clean clouds: mean CD "
-        "x100 0.2296 -> 0.2286, the truck 0.291 -> 0.281); false: the paper's s(sigma) always",
+        "as sparse as their grid (spacing >= 1.9 voxels, pipeline.scale.is_sparse); on denser "
+        "clouds s >= 1 (16 EVAL clean clouds: mean CD x100 0.2296 -> 0.2286, the truck 0.291 "
+        "-> 0.281), but on a real aerial tile the surface then runs up to 2.7 voxels past the "
+        "scan's edge (docs/adaptive.md, session 11); off by default: the paper's s(sigma)",
     )
     noisy_padding: NoisyPadding = _opt(
         NoisyPadding.STRAYS,

@@ -90,11 +90,13 @@ def test_noisy_padding_rules():
 
 
 def test_curved_patches_shrink_only_on_sparse_clouds():
-    """The paper's s < 1 on curved patches applies where the cloud is as sparse
-    as its grid; on a denser cloud no patch radius falls below r0, unless the
-    paper's rule is asked for (``shrink_only_sparse`` false)."""
+    """With ``shrink_only_sparse`` the paper's s < 1 on curved patches applies
+    where the cloud is as sparse as its grid; on a denser cloud no patch radius
+    falls below r0. Off (the default) it is the paper's rule everywhere."""
     pts = _noisy_sheet(noise=0.0)
-    cfg = ReconstructConfig.from_flat(resolution=96, outliers="off", scale_k=0)
+    cfg = ReconstructConfig.from_flat(
+        resolution=96, outliers="off", scale_k=0, shrink_only_sparse=True
+    )
     grid, tree = Grid.for_resolution(cfg.resolution), cKDTree(pts)
     r0 = cfg.r0
 
@@ -104,7 +106,9 @@ def test_curved_patches_shrink_only_on_sparse_clouds():
 
     dense, st_dense = radii(cfg, 0.5 * grid.h)
     sparse, st_sparse = radii(cfg, 2.0 * grid.h)
-    paper, st_paper = radii(cfg.replace(shrink_only_sparse=False), 0.5 * grid.h)
+    paper, st_paper = radii(
+        ReconstructConfig().replace(resolution=96, outliers="off", scale_k=0), 0.5 * grid.h
+    )
     assert dense.min() >= r0 * (1 - 1e-9) and not st_dense["curved_shrink"]
     assert sparse.min() < 0.9 * r0 and st_sparse["curved_shrink"]
     assert paper.min() < 0.9 * r0 and st_paper["curved_shrink"]
