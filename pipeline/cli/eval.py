@@ -154,13 +154,39 @@ def _run_scans(args: argparse.Namespace) -> int:
         cfg.validate()
         if args.report_only:
             data = load_records(out / "scans.json")
+        else:
+            data = run_scan_suite(cfg, log=lambda s: print(s, flush=True))
+        if args.merge:
+            data = _merged_scans(data, args.merge)
+        if args.report_only or args.merge:
             write_scan_report(data, out)
-            return data
-        return run_scan_suite(cfg, log=lambda s: print(s, flush=True))
+        return data
 
     return _publish(
         args, out / "scans.md", produce, scans_readme_section, begin=SCANS_BEGIN, end=SCANS_END
     )
+
+
+def _merged_scans(data: dict, paths: list[Path]) -> dict:
+    """This scan run's rows with the method runs of earlier scan runs (their
+    ``scans.json``): per (scan, method) the first found wins, this run first,
+    then ``paths`` in order (PATH@poisson,bpa: only those methods), over the
+    scans this run has (so a peers' run fills in beside a new run of ours)."""
+    from pipeline.evaluation.suite import load_records
+
+    rows = {r["scan"]: r for r in data["scans"]}
+    for spec in paths:
+        path, _, methods = str(spec).partition("@")
+        keep = set(methods.split(",")) if methods else None
+        for r in load_records(Path(path)).get("scans", []):
+            mine = rows.get(r["scan"])
+            if mine is None:
+                continue
+            for method, got in r["runs"].items():
+                if keep is None or method in keep:
+                    mine["runs"].setdefault(method, got)
+    data["meta"]["merged_from"] = [str(p) for p in paths]
+    return data
 
 
 def _publish(args, md: Path, produce: Callable[[], dict], section, **markers) -> int:

@@ -251,6 +251,11 @@ def scan_tables(data: dict, *, previews: str | None = "previews") -> str:
     m = meta.get("machine") or {}
     lines = [
         f"Command: `{meta.get('command', '')}`  ",
+        *(
+            [f"Merged with (methods this run did not have): {', '.join(meta['merged_from'])}  "]
+            if meta.get("merged_from")
+            else []
+        ),
         f"Machine: {m.get('cpu')}, {m.get('cores')} cores, torch {m.get('torch')}, "
         f"GPU: {m.get('cuda') or 'none'}; shared, so compare times as ratios.  ",
         f"Ours: `ReconstructConfig()` defaults (resolution {meta.get('resolution')}, "

@@ -103,3 +103,31 @@ def test_scan_filter_and_subsample(scans_dir, tmp_path):
     row = run_scan_suite(cfg, log=lambda s: None)["scans"][0]
     assert row["points"] == 500 and row["points_file"] == 1296 and row["subsampled"]
     assert "500 of 1296 ‡" in (tmp_path / "scans.md").read_text()
+
+
+def test_merge_fills_in_the_methods_an_earlier_run_had(run, scans_dir, tmp_path):
+    """--merge PATH@poisson,bpa on a run of ours alone: the peers' rows of the
+    earlier run join each scan this run has; ours stays this run's."""
+    out, data = run
+    earlier = json.loads((out / "scans.json").read_text())
+    for r in earlier["scans"]:
+        for x in r["runs"].values():
+            x["marker"] = "earlier"  # marks what came from the earlier run
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(earlier))
+    only_ours = {
+        "meta": {**data["meta"], "methods": ["ours"]},
+        "scans": [{**r, "runs": {"ours": r["runs"]["ours"]}} for r in data["scans"]],
+    }
+    new = tmp_path / "new"
+    new.mkdir()
+    (new / "scans.json").write_text(json.dumps(only_ours))
+    args = ["eval", "--suite", "scans", "--scans", str(scans_dir), "--out", str(new)]
+    assert main([*args, "--report-only", "--merge", f"{old}@poisson,bpa"]) == 0
+    merged = json.loads((new / "scans.json").read_text())
+    for r in merged["scans"]:
+        assert set(r["runs"]) == {"ours", "poisson", "bpa"}
+        assert "marker" not in r["runs"]["ours"]
+        assert r["runs"]["bpa"]["marker"] == r["runs"]["poisson"]["marker"] == "earlier"
+    md = (new / "scans.md").read_text()
+    assert "Merged with" in md and "| bpa |" in md
