@@ -336,7 +336,7 @@ def _mesh_on_grid(
         grid,
         cfg,
         noise=data.noise,
-        strays=norm.n_outliers > 0,
+        strays=data.strays,
         spacing=data.spacing,
     )
     plan_time = time.perf_counter() - t

@@ -167,6 +167,13 @@ def _run_scans(args: argparse.Namespace) -> int:
     )
 
 
+def _merge_source(spec: str | Path) -> tuple[Path, set[str] | None]:
+    """A ``--merge`` argument: PATH, or PATH@method,method for only those methods
+    of that run (None: all of them)."""
+    path, _, methods = str(spec).partition("@")
+    return Path(path), set(methods.split(",")) if methods else None
+
+
 def _merged_scans(data: dict, paths: list[Path]) -> dict:
     """This scan run's rows with the method runs of earlier scan runs (their
     ``scans.json``): per (scan, method) the first found wins, this run first,
@@ -176,9 +183,8 @@ def _merged_scans(data: dict, paths: list[Path]) -> dict:
 
     rows = {r["scan"]: r for r in data["scans"]}
     for spec in paths:
-        path, _, methods = str(spec).partition("@")
-        keep = set(methods.split(",")) if methods else None
-        for r in load_records(Path(path)).get("scans", []):
+        path, keep = _merge_source(spec)
+        for r in load_records(path).get("scans", []):
             mine = rows.get(r["scan"])
             if mine is None:
                 continue
@@ -280,10 +286,10 @@ def _merged(cfg, data: dict, paths: list[Path]) -> dict:
     from pipeline.evaluation.suite import load_records, write_report
 
     runs, only = [data], [None]
-    for spec in paths:  # PATH or PATH@method,method: only those methods of that run
-        path, _, methods = str(spec).partition("@")
-        runs.append(load_records(Path(path)))
-        only.append(set(methods.split(",")) if methods else None)
+    for spec in paths:
+        path, keep = _merge_source(spec)
+        runs.append(load_records(path))
+        only.append(keep)
     records: dict[tuple, dict] = {}
     floors: dict = {}
     for run, keep in zip(runs, only, strict=True):
