@@ -347,6 +347,13 @@ class RadiusConfig:
         "-> 0.281), but on a real aerial tile the surface then runs up to 2.7 voxels past the "
         "scan's edge (docs/adaptive.md, session 11); off by default: the paper's s(sigma)",
     )
+    edge_offset: float | None = _opt(
+        0.7,
+        "with shrink_only_sparse: a dense cloud's curved queries whose points' centroid lies "
+        "more than this many radii from the query along the surface (the edge of a scan, "
+        "pipeline.curvature.tangential_offset) keep the paper's shrink; None: no shrink on "
+        "any of them",
+    )
     noisy_padding: NoisyPadding = _opt(
         NoisyPadding.STRAYS,
         "padding of short patches on noisy data (noise >= 0.2 voxel): 'strays' (the "
@@ -373,6 +380,11 @@ class RadiusConfig:
             _fail("uniform_when_noisy", self.uniform_when_noisy, "true or false")
         if not isinstance(self.shrink_only_sparse, bool):
             _fail("shrink_only_sparse", self.shrink_only_sparse, "true or false")
+        e = self.edge_offset
+        if e is not None and (
+            isinstance(e, bool) or not isinstance(e, int | float) or not 0 <= e < math.inf
+        ):
+            _fail("edge_offset", e, "a finite number >= 0 or None")
         object.__setattr__(
             self, "noisy_padding", _enum(NoisyPadding, "noisy_padding", self.noisy_padding)
         )
@@ -442,6 +454,13 @@ class ExtractConfig:
         "remove faces farther than this many max(spacing, voxel) from every input point: gaps "
         "up to twice that close, wider ones stay open (none: keep all)",
     )
+    restore_tolerance: float | None = _opt(
+        1.5,
+        "after the cut, dropped cover faces come back next to input points farther than this "
+        "many voxels from the kept ones (at most the self-check's tolerance, 2 x max(spacing, "
+        "voxel)): the far side of a plate a few voxels thick; None: the self-check's tolerance "
+        "(the previous rule)",
+    )
     snap: bool = _opt(True, "move vertices onto local fits of the input points (sub-voxel)")
     snap_fit: SnapFit = _opt(
         SnapFit.QUADRIC,
@@ -474,11 +493,12 @@ class ExtractConfig:
             isinstance(self.iso, int | float) and math.isfinite(self.iso) and self.iso > 0
         ):
             _fail("iso", self.iso, "a finite number > 0 or None")
-        t = self.trim
-        if t is not None and not (
-            isinstance(t, int | float) and not isinstance(t, bool) and 0 < t < math.inf
-        ):
-            _fail("trim", t, "a finite number > 0 or None")
+        for name in ("trim", "restore_tolerance"):
+            t = getattr(self, name)
+            if t is not None and not (
+                isinstance(t, int | float) and not isinstance(t, bool) and 0 < t < math.inf
+            ):
+                _fail(name, t, "a finite number > 0 or None")
         for name in ("cut", "snap", "retry_coarser"):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), "true or false")

@@ -15,7 +15,7 @@ import numpy as np
 
 from .queries import Neighbours
 
-__all__ = ["surface_variation", "neighbourhood_variation"]
+__all__ = ["surface_variation", "neighbourhood_variation", "tangential_offset"]
 
 _CHUNK = 32768
 
@@ -117,6 +117,53 @@ def neighbourhood_variation(
         for j, eps in enumerate(noises):
             out[j, sl] = _sigma(lam, cnt, eps)
     return out if isinstance(noise, tuple) else out[0]
+
+
+def tangential_offset(
+    points: np.ndarray, neighbours: Neighbours, queries: np.ndarray, *, radius: np.ndarray
+) -> np.ndarray:
+    """How far, along the surface, the centroid of each query's points within
+    ``radius`` lies from the query, in units of that radius.
+
+    Why: a query inside a sampled surface has its points all around it, so the
+    centroid sits over it (up to sampling, ~0.1 r at 30 points) whatever the
+    surface's curvature; a query at or past the edge of a scan has them on one
+    side (a half disc: 0.42 r). The offset along the normal is the query's
+    distance to the surface, which is not one-sidedness, so it is projected out
+    (normal: the covariance's smallest eigenvector). 0 under 3 points.
+
+    Parameters
+    ----------
+    points : (p, 3) float
+    neighbours : Neighbours
+        Sorted lists of the m ``queries``.
+    queries : (m, 3) float
+    radius : (m,) float
+
+    Returns
+    -------
+    (m,) float64
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    q = np.asarray(queries, dtype=np.float64)
+    m = len(neighbours)
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float32), (m,))
+    out = np.zeros(m)
+    for s in range(0, m, _CHUNK):
+        sl = slice(s, min(s + _CHUNK, m))
+        within = neighbours.dist[sl] <= r[sl, None]
+        cnt = within.sum(axis=1)
+        row, col = np.nonzero(within)
+        if len(row) == 0:
+            continue
+        ids = neighbours.index[sl][row, col]
+        p = np.take(pts, ids, axis=0) - np.take(q[sl], row, axis=0)  # query at the origin
+        mean, cov = _moments(p, row, len(cnt), np.ones(len(row)))
+        normal = np.linalg.eigh(cov)[1][:, :, 0]
+        along = mean - np.einsum("ki,ki->k", mean, normal)[:, None] * normal
+        ok = cnt >= 3
+        out[sl] = np.where(ok, np.linalg.norm(along, axis=1) / np.maximum(r[sl], 1e-12), 0.0)
+    return out
 
 
 #: ``neighbourhood_variation(robust=True)`` drops points beyond this many sqrt(l0),

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import Mode, NoisyPadding, ReconstructConfig
-from .curvature import neighbourhood_variation
+from .curvature import neighbourhood_variation, tangential_offset
 from .errors import ReconstructionError
 from .normalise import UnitCube
 from .patches import lattice_keys
@@ -211,12 +211,15 @@ def _adaptive(
     no_shrink = not uniform and cfg.radius.shrink_only_sparse and not sparse
     if uniform:  # sigma ranks the noise here (pipeline.scale.is_noisy): s = 1
         sched = dataclasses.replace(sched, s_max=1.0, s_min=1.0)
-    elif no_shrink:  # a dense cloud: curved patches keep r0 (docs/adaptive.md, session 11)
-        sched = dataclasses.replace(sched, s_min=1.0)
+    s_of = sched.scale(sigma)
+    edge = np.zeros(len(coarse), dtype=bool)
+    if no_shrink:  # a dense cloud: curved patches keep r0 (docs/adaptive.md, session 11)
+        edge = _edge_queries(pts, nb, grid.xyz(coarse), r0 * s_of, s_of < 1.0, cfg)
+        s_of = np.where(edge, s_of, np.maximum(s_of, 1.0))
     # the paper's r0 s(sigma), never below what the local data needs (issue 13) nor
     # below the radius that still averages the data's noise (issue 14)
     floor = _noise_floor(cfg, noise)
-    radius = np.maximum(np.maximum(r0 * sched.scale(sigma), scale), floor)
+    radius = np.maximum(np.maximum(r0 * s_of, scale), floor)
     thr = cfg.sampling.refine_threshold
     padding = padding_rule(cfg, noisy, strays)
     duplicate = _duplicate(sigma, sigma_refine, sched, cfg, padding)
@@ -257,10 +260,11 @@ def _adaptive(
         "refinement_sites": int(len(children)),
         "sigma_percentiles": sched.as_dict(),
         "neighbour_lists_truncated": int(nb.truncated.sum()),
-        "data_scaled_queries": int((scale > r0 * sched.scale(sigma)).sum()),
+        "data_scaled_queries": int((scale > r0 * s_of).sum()),
         "sigma_rule": cfg.radius.sigma_rule.value,
         "uniform_radius": bool(uniform),
         "curved_shrink": not (uniform or no_shrink),
+        "edge_shrunk_queries": int(edge.sum()),  # no_shrink: kept the shrink at a scan edge
         # the noise taken off sigma's eigenvalues (radius schedule, refinement test)
         "sigma_noise_taken_off": dict(
             zip(("radius", "refine"), _sigma_noises(cfg, noise), strict=True)
@@ -268,11 +272,37 @@ def _adaptive(
         "padding": padding.value,
         "duplicated_queries": int(duplicate.sum()),
         "noise_floor": floor,
-        "noise_floored_queries": int((floor > np.maximum(r0 * sched.scale(sigma), scale)).sum()),
+        "noise_floored_queries": int((floor > np.maximum(r0 * s_of, scale)).sum()),
     }
     return QueryPlan(
         chunks, stages, seconds, total=n_coarse + len(children), site_radius=site_radius
     )
+
+
+def _edge_queries(
+    pts: np.ndarray,
+    nb: Neighbours,
+    xyz: np.ndarray,
+    radius: np.ndarray,
+    curved: np.ndarray,
+    cfg: ReconstructConfig,
+) -> np.ndarray:
+    """Which ``curved`` queries sit at the edge of the scan (their points' centroid
+    more than ``radius.edge_offset`` radii along the surface,
+    :func:`pipeline.curvature.tangential_offset`, over their shrunk ``radius``).
+
+    Why: without the shrink, a query past the last points of a real scan finds
+    enough of them within r0 for the network to continue the surface (the Autzen
+    tile: 2.7 voxels past its edge, docs/adaptive.md session 11); the paper's
+    2/3 r0 there keeps the surface at the points."""
+    thr = cfg.radius.edge_offset
+    edge = np.zeros(len(xyz), dtype=bool)
+    if thr is None or not curved.any():
+        return edge
+    rows = np.flatnonzero(curved)
+    off = tangential_offset(pts, nb.take(rows), xyz[rows], radius=radius[rows])
+    edge[rows] = off > thr
+    return edge
 
 
 def padding_rule(cfg: ReconstructConfig, noisy: bool, strays: bool) -> NoisyPadding:

@@ -44,7 +44,7 @@ from .planning import QueryPlan, near_zero_plan, plan_queries, site_keys
 from .queries import Grid
 from .report import build_report
 from .report import counts as report_counts
-from .scale import DataScale, estimate_scale, is_noisy, is_sparse
+from .scale import DataScale, estimate_scale, is_noisy, is_sparse, surface_detail
 from .selfcheck import SelfCheck, check_tolerance, self_check
 from .smooth import smooth_field, smoothing_sigma
 from .snap import snap_to_points
@@ -289,6 +289,11 @@ def _evaluate_near_zero(
     return both, int(len(second.sites))
 
 
+def _voxels(n: float | None, h: float) -> float | None:
+    """``n`` voxels in unit-cube units (None stays None)."""
+    return None if n is None else float(n) * h
+
+
 def _odd_count(shape: tuple[int, int, int]) -> np.ndarray:
     """How many of each site's indices are odd (0: coarse, 1: edge, 2: face, 3: cell)."""
     i, j, k = (np.arange(n, dtype=np.uint8) & 1 for n in shape)
@@ -391,6 +396,7 @@ def _mesh_on_grid(
             progress=prog.stage("extract"),
             support=norm.points,  # parts the data holds are kept (thin poles, wires)
             support_tolerance=check_tolerance(data.spacing, grid.h),
+            restore_tolerance=_voxels(cfg.extract.restore_tolerance, grid.h),
         )
     except RuntimeError as exc:  # the extractor's "no surface below the iso-value"
         raise ReconstructionError(f"{pc.source}: mesh extraction failed ({exc})") from exc
@@ -425,6 +431,18 @@ def _mesh_on_grid(
     extract_time = time.perf_counter() - t
     timings = {"patch": plan_time + ev.patch_seconds, "udf": udf_time, "extract": extract_time}
     return _GridRun(cfg, grid, plan, ext, len(ev.sites), n_filled, timings, check, ev.point_slots)
+
+
+def _with_detail(data: DataScale, norm: _Normalised, cfg: ReconstructConfig) -> DataScale:
+    """``data`` with its surface detail measured where it picks the grid: an
+    "auto" grid set by the noise of a cloud without strays
+    (:data:`pipeline.scale.SMOOTH_NOISE_RATIO`), over r0 on the grid the finer
+    noise voxel gives."""
+    if not cfg.auto_resolution or data.strays or not data.noise_sets_grid():
+        return data
+    res, _ = data.resolution(cfg.sampling.max_resolution)
+    detail = surface_detail(norm.points, norm.tree, noise=data.noise, radius=cfg.radius.r0_at(res))
+    return dataclasses.replace(data, detail=detail)
 
 
 def _choose_grid(cfg: ReconstructConfig, data: DataScale) -> tuple[ReconstructConfig, dict]:
@@ -664,8 +682,12 @@ def reconstruct(
     t = time.perf_counter()
     norm = _normalise(pc, cfg, unit)
     # the scan's own spacing and noise (unit-cube units), and whether it had strays
-    data = dataclasses.replace(
-        estimate_scale(norm.points, tree=norm.tree), strays=norm.n_outliers > 0
+    data = _with_detail(
+        dataclasses.replace(
+            estimate_scale(norm.points, tree=norm.tree), strays=norm.n_outliers > 0
+        ),
+        norm,
+        cfg,
     )
     run_cfg, grid_choice = _choose_grid(cfg, data)
     tiled = None if unit is not None else _choose_tiling(cfg, data, norm, pc)
@@ -731,6 +753,7 @@ def reconstruct(
             "voxel": run.grid.h / norm.unit.scale,  # in the scan's units
             "spacing": data.spacing / norm.unit.scale,
             "noise": data.noise / norm.unit.scale,
+            "detail": data.detail,  # measured only where the noise sets the grid
         },
     )
     return _finish(vertices, faces, report, gt_frame, prog, progress)

@@ -6,7 +6,7 @@ rough at the voxel scale, the double cover tears and the cut fails (issue 14:
 every catastrophic case at 256 held at 128). With ``resolution = "auto"`` the
 grid follows the data instead: the voxel is at least ``spacing / SPACING_RATIO``
 (about the 256 grid on a 50k-point unit-cube scan) and at least
-2.5-3 x the noise (:data:`NOISE_RATIO`), between :data:`MIN_AUTO_RESOLUTION` and the
+2.5-4 x the noise (:data:`NOISE_RATIO`, :data:`SMOOTH_NOISE_RATIO`), between :data:`MIN_AUTO_RESOLUTION` and the
 configured maximum. The chosen grid and the reason go into the report.
 
 All lengths here are in unit-cube units (:mod:`pipeline.normalise`).
@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .queries import Grid
+from .curvature import neighbourhood_variation
+from .queries import Grid, gather_neighbours
 
 __all__ = [
     "DataScale",
@@ -27,8 +28,10 @@ __all__ = [
     "NOISY_FRACTION",
     "NOISE_RATIO",
     "SPACING_K",
+    "SMOOTH_NOISE_RATIO",
     "STRAYS_NOISE_RATIO",
     "estimate_scale",
+    "surface_detail",
     "is_noisy",
     "is_sparse",
     "point_spacing",
@@ -51,6 +54,25 @@ SPACING_RATIO = 2.0
 #: 0.393 -> 0.399).
 STRAYS_NOISE_RATIO = 2.5
 NOISE_RATIO = 3.0
+#: Where the noise sets the grid and the surface has little detail at the patch
+#: scale (:attr:`DataScale.detail` below :data:`DETAIL_MAX`) the voxel is
+#: SMOOTH_NOISE_RATIO x the noise: a coarser voxel averages more of the noise
+#: and a smooth surface loses nothing to it. On the 16 EVAL ``noisy`` clouds
+#: (session 12, ``results/ab_noise_ratio40.jsonl`` against the product suite's
+#: 3.0 rows) 4.0 was better on the 11 smooth ones but camelhead (table cloth
+#: 0.1864 -> 0.1808, t-shirt 0.1929 -> 0.1907, face 0.2275 -> 0.2254, 45 % fewer
+#: evaluations) and worse on the 5 with detail >= 0.36 (the dress's close
+#: layers 0.2545 -> 0.2718, the truck 0.327 -> 0.355, the chair, featuretype).
+SMOOTH_NOISE_RATIO = 4.0
+#: The detail above which a noisy cloud keeps NOISE_RATIO: the smooth clouds
+#: above measure 0.00-0.22, the detailed ones 0.36-0.53.
+DETAIL_MAX = 0.3
+#: A point is "detail" where its surface variation over a patch (the noise's
+#: variance taken off, :func:`pipeline.curvature.neighbourhood_variation`) is
+#: above this (the refinement threshold's default: a patch the planner refines).
+DETAIL_SIGMA = 0.05
+#: Points sampled for the detail fraction.
+DETAIL_SAMPLE = 4000
 #: The coarsest grid "auto" picks (finer detail than this is always there).
 MIN_AUTO_RESOLUTION = 96
 #: The spacing is the median distance to the SPACING_K-th nearest point: the 4th,
@@ -99,17 +121,26 @@ class DataScale:
     spacing: float
     noise: float
     strays: bool = False
+    #: Fraction of the surface curved at the patch scale (:func:`surface_detail`);
+    #: None: not measured (it is only where the noise sets the grid).
+    detail: float | None = None
+
+    def noise_sets_grid(self) -> bool:
+        """Whether the noise, not the spacing, bounds the voxel."""
+        return STRAYS_NOISE_RATIO * self.noise > self.spacing / SPACING_RATIO
 
     def voxel(self) -> tuple[float, str]:
         """The finest voxel this data supports (unit-cube units) and what sets
         it ("spacing" or "noise"): ``max(spacing / SPACING_RATIO, STRAYS_NOISE_RATIO x
         noise)``, and ``NOISE_RATIO x noise`` where the noise sets it on a cloud
-        without strays (see :data:`NOISE_RATIO`)."""
-        h_spacing = self.spacing / SPACING_RATIO
-        h_noise = STRAYS_NOISE_RATIO * self.noise
-        if h_noise <= h_spacing:
-            return h_spacing, "spacing"
-        return (h_noise if self.strays else NOISE_RATIO * self.noise), "noise"
+        without strays (see :data:`NOISE_RATIO`), ``SMOOTH_NOISE_RATIO x noise``
+        there when the surface's :attr:`detail` is below :data:`DETAIL_MAX`."""
+        if not self.noise_sets_grid():
+            return self.spacing / SPACING_RATIO, "spacing"
+        if self.strays:
+            return STRAYS_NOISE_RATIO * self.noise, "noise"
+        smooth = self.detail is not None and self.detail < DETAIL_MAX
+        return (SMOOTH_NOISE_RATIO if smooth else NOISE_RATIO) * self.noise, "noise"
 
     def resolution(self, maximum: int) -> tuple[int, str]:
         """The grid this data supports, at most ``maximum``, and why."""
@@ -124,11 +155,48 @@ class DataScale:
         elif res == MIN_AUTO_RESOLUTION:
             why = f"the minimum ({MIN_AUTO_RESOLUTION}): the {which} asks for a voxel of {h:.4g}"
         else:
-            why = f"the {which}: voxel >= {h:.4g} (spacing {self.spacing:.4g}, noise {self.noise:.4g})"
+            why = (
+                f"the {which}: voxel >= {h:.4g} (spacing {self.spacing:.4g}, noise {self.noise:.4g}"
+            )
+            why += ")" if self.detail is None else f", detail {self.detail:.2f})"
         return res, why
 
-    def as_dict(self) -> dict[str, float | bool]:
-        return {"spacing": self.spacing, "noise": self.noise, "strays": self.strays}
+    def as_dict(self) -> dict[str, float | bool | None]:
+        return {
+            "spacing": self.spacing,
+            "noise": self.noise,
+            "strays": self.strays,
+            "detail": self.detail,
+        }
+
+
+def surface_detail(
+    points: np.ndarray,
+    tree: cKDTree,
+    *,
+    noise: float,
+    radius: float,
+    sample: int = DETAIL_SAMPLE,
+    seed: int = 0,
+) -> float:
+    """Fraction of (a sample of) the points whose neighbourhood within ``radius``
+    is curved: surface variation, the ``noise``'s variance taken off, above
+    :data:`DETAIL_SIGMA`.
+
+    Why: which noisy clouds can take a coarser voxel (:data:`SMOOTH_NOISE_RATIO`)
+    is a property of the surface at the patch scale (a cloth, a face: almost no
+    point curved; a truck, a chair, a layered dress: a third to a half), which
+    the points tell before any grid exists.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 4 or radius <= 0:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    q = pts if len(pts) <= sample else pts[rng.choice(len(pts), sample, replace=False)]
+    # the tree, not the cell table: a table for this radius would evict the planner's
+    nb = gather_neighbours(tree, q, radius=radius, search="tree")
+    sigma = neighbourhood_variation(pts, nb, radius=radius, noise=noise)
+    return float(np.mean(sigma > DETAIL_SIGMA))
 
 
 def point_spacing(points: np.ndarray, *, sample: int | None = 20_000, seed: int = 0) -> float:

@@ -91,6 +91,7 @@ def extract_mesh(
     support: np.ndarray | None = None,
     support_tolerance: float | None = None,
     min_support: int = MIN_SUPPORT,
+    restore_tolerance: float | None = None,
 ) -> ExtractResult:
     """Extract the zero level set of an unsigned distance field sampled on a grid.
 
@@ -135,6 +136,13 @@ def extract_mesh(
         than ``support_tolerance`` from the mesh, the cover's faces next to them
         are put back and their components kept: a thin pole or wire whose
         double cover the cut dropped whole stays in the mesh (issue 13).
+    restore_tolerance : float, optional
+        That put-back after the cut looks for points farther than this (world
+        units) from the kept faces when it is below ``support_tolerance``: on a
+        sparse cloud the support tolerance is twice the point spacing (4
+        voxels), which a plate 1-3 voxels thick, whose far side the cut
+        dropped, lies within (the kept side is that near its far side's
+        points); None: ``support_tolerance``.
 
     Returns
     -------
@@ -164,6 +172,7 @@ def extract_mesh(
     if support is not None and len(support):
         sup = (np.asarray(support, dtype=np.float64) - lo) / h  # grid-index units
     tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
+    restore_tol = tol if restore_tolerance is None else restore_tolerance / h
     for i, level in enumerate(levels):
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
@@ -207,7 +216,7 @@ def extract_mesh(
     if sup is not None:
         if cut:
             faces, info["restored_supported_faces"] = _restore_supported(
-                x, faces, dropped, sup, tol, min_support
+                x, faces, dropped, sup, min(tol, restore_tol), min_support
             )
     x, faces = _cleanup(
         x, faces, min_component=min_component, support=sup, tol=tol, min_support=min_support

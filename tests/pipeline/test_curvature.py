@@ -116,3 +116,22 @@ def test_denoised_sigma_takes_the_noise_off_and_keeps_curvature():
     raw = neighbourhood_variation(noisy_cap, nb, radius=rc)
     np.testing.assert_allclose(den, _cap_sigma(R, rc), rtol=0.15)
     assert np.all(raw > 1.2 * _cap_sigma(R, rc))  # the paper's sigma reads the noise
+
+
+def test_tangential_offset_is_one_sidedness_not_distance():
+    """A query over the middle of a sampled disc has its points' centroid over
+    it (offset ~0, also when it is off the plane); at the disc's rim a half
+    disc's (4 / 3 pi = 0.42 radius); past the rim more."""
+    from pipeline.curvature import tangential_offset
+
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 2 * np.pi, 20_000)
+    rad = 0.5 * np.sqrt(rng.uniform(0, 1, 20_000))
+    pts = np.c_[rad * np.cos(a), rad * np.sin(a), np.zeros(20_000)]
+    q = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.03], [0.5, 0.0, 0.0], [0.55, 0.0, 0.01]])
+    r = 0.1
+    nb = gather_neighbours(cKDTree(pts), q, radius=r, k=4096)
+    off = tangential_offset(pts, nb, q, radius=np.full(4, r))
+    assert off[0] < 0.1 and off[1] < 0.1  # sampling: ~0.03 at 800 points
+    assert abs(off[2] - 4 / (3 * np.pi)) < 0.05
+    assert off[3] > 0.6

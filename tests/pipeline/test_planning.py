@@ -95,7 +95,7 @@ def test_curved_patches_shrink_only_on_sparse_clouds():
     falls below r0. Off (the default) it is the paper's rule everywhere."""
     pts = _noisy_sheet(noise=0.0)
     cfg = ReconstructConfig.from_flat(
-        resolution=96, outliers="off", scale_k=0, shrink_only_sparse=True
+        resolution=96, outliers="off", scale_k=0, shrink_only_sparse=True, edge_offset=None
     )
     grid, tree = Grid.for_resolution(cfg.resolution), cKDTree(pts)
     r0 = cfg.r0
@@ -114,3 +114,23 @@ def test_curved_patches_shrink_only_on_sparse_clouds():
     assert paper.min() < 0.9 * r0 and st_paper["curved_shrink"]
     np.testing.assert_array_equal(sparse, paper)  # the same schedule, the paper's
     assert dense.max() == pytest.approx(paper.max())  # flat patches still grow
+
+
+def test_without_the_shrink_the_edge_of_the_scan_keeps_it():
+    """With ``shrink_only_sparse`` and ``edge_offset``, the dense cloud's curved
+    queries whose points lie to one side (the sheet's rim) keep the paper's
+    shrink; the others keep r0 or more."""
+    pts = _noisy_sheet(noise=0.0)
+    cfg = ReconstructConfig.from_flat(
+        resolution=96, outliers="off", scale_k=0, shrink_only_sparse=True, edge_offset=0.5
+    )
+    grid, tree = Grid.for_resolution(cfg.resolution), cKDTree(pts)
+    plan = plan_queries(pts, tree, grid, cfg, spacing=0.5 * grid.h)
+    chunks = list(plan.chunks())
+    xyz = grid.xyz(np.concatenate([c[0] for c in chunks]))
+    radius = np.concatenate([c[2] for c in chunks])
+    shrunk = radius < cfg.r0 * (1 - 1e-9)
+    assert plan.stages["edge_shrunk_queries"] > 0 and shrunk.any()
+    # the shrunk ones (and their refinement children) are at the rim
+    rim = np.abs(xyz[:, :2]).max(axis=1) > 0.4 - 1.5 * cfg.r0
+    assert rim[shrunk].all()

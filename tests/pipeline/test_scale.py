@@ -9,11 +9,14 @@ from scipy.spatial import cKDTree
 from pipeline.config import ReconstructConfig
 from pipeline.queries import Grid, near_surface_neighbours, point_scales
 from pipeline.scale import (
+    DETAIL_MAX,
     MIN_AUTO_RESOLUTION,
     NOISE_RATIO,
+    SMOOTH_NOISE_RATIO,
     STRAYS_NOISE_RATIO,
     DataScale,
     estimate_scale,
+    surface_detail,
 )
 
 
@@ -61,6 +64,46 @@ def test_noise_voxel_is_finer_where_strays_were_dropped():
     # where the spacing sets the grid at 2.5 x noise, 3 x noise does not take over
     sparse = DataScale(spacing=0.02, noise=0.0036)  # 2.5 n = 0.009 < 0.01 < 3 n
     assert sparse.voxel() == (pytest.approx(0.01), "spacing")
+
+
+def test_smooth_noisy_surfaces_take_the_coarser_noise_voxel():
+    """A measured detail below DETAIL_MAX gives SMOOTH_NOISE_RATIO x noise; above
+    it, or not measured, NOISE_RATIO; strays and the spacing keep their rules."""
+    n = 0.0016
+    assert DataScale(0.002, n, detail=0.05).voxel() == (
+        pytest.approx(SMOOTH_NOISE_RATIO * n),
+        "noise",
+    )
+    assert DataScale(0.002, n, detail=DETAIL_MAX + 0.1).voxel()[0] == pytest.approx(NOISE_RATIO * n)
+    assert DataScale(0.002, n).voxel()[0] == pytest.approx(NOISE_RATIO * n)
+    assert DataScale(0.002, n, strays=True, detail=0.0).voxel()[0] == pytest.approx(
+        STRAYS_NOISE_RATIO * n
+    )
+    assert DataScale(0.02, 0.0036, detail=0.0).voxel() == (pytest.approx(0.01), "spacing")
+    smooth, why = DataScale(0.002, n, detail=0.05).resolution(256)
+    assert smooth < DataScale(0.002, n, detail=0.5).resolution(256)[0] and "detail 0.05" in why
+
+
+def _corrugated(n: int, amplitude: float, wavelength: float, noise: float) -> np.ndarray:
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-0.5, 0.5, (n, 2))
+    z = amplitude * np.sin(2 * np.pi * xy[:, 0] / wavelength)
+    return np.c_[xy, z + noise * rng.standard_normal(n)]
+
+
+def test_surface_detail_counts_curvature_not_noise():
+    """A noisy plane has no detail (the noise's variance is taken off sigma), a
+    surface corrugated at the patch scale has a large share of it."""
+    noise, radius = 0.002, 0.03
+    flat = _plane(50_000, noise=noise)
+    wavy = _corrugated(50_000, amplitude=0.03, wavelength=0.1, noise=noise)
+    d_flat = surface_detail(flat, cKDTree(flat), noise=noise, radius=radius)
+    d_wavy = surface_detail(wavy, cKDTree(wavy), noise=noise, radius=radius)
+    assert d_flat < 0.05
+    assert d_wavy > DETAIL_MAX
+    # without the noise taken off, the noise reads as detail over a small patch
+    assert surface_detail(flat, cKDTree(flat), noise=0.0, radius=0.4 * radius) > DETAIL_MAX
+    assert surface_detail(flat, cKDTree(flat), noise=noise, radius=0.4 * radius) < 0.05
 
 
 def test_data_scale_keeps_the_thin_half_of_a_density_step():
