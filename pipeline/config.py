@@ -340,19 +340,20 @@ class RadiusConfig:
         "network was trained on; false: the paper's s(sigma) always",
     )
     shrink_only_sparse: bool = _opt(
-        False,
+        True,
         "the paper's smaller radius on curved patches (s < 1, down to s_min) only on clouds "
-        "as sparse as their grid (spacing >= 1.9 voxels, pipeline.scale.is_sparse); on denser "
-        "clouds s >= 1 (16 EVAL clean clouds: mean CD x100 0.2296 -> 0.2286, the truck 0.291 "
-        "-> 0.281), but on a real aerial tile the surface then runs up to 2.7 voxels past the "
-        "scan's edge (docs/adaptive.md, session 11); off by default: the paper's s(sigma)",
+        "as sparse as their grid (spacing >= 1.9 voxels, pipeline.scale.is_sparse) and at the "
+        "edge of a scan (edge_offset); elsewhere on denser clouds s >= 1 (16 EVAL clean "
+        "clouds: the truck 0.284 -> 0.279, the dress 0.208 -> 0.205, docs/adaptive.md session "
+        "12); false: the paper's s(sigma) everywhere",
     )
     edge_offset: float | None = _opt(
-        0.7,
+        0.9,
         "with shrink_only_sparse: a dense cloud's curved queries whose points' centroid lies "
-        "more than this many radii from the query along the surface (the edge of a scan, "
-        "pipeline.curvature.tangential_offset) keep the paper's shrink; None: no shrink on "
-        "any of them",
+        "more than this many radii from the query along the surface (past the edge of a scan, "
+        "pipeline.curvature.tangential_offset) keep the paper's shrink, so the surface stops "
+        "at the last points (Autzen tile: 3.6 m past them, as the paper's rule, against 21.9 m "
+        "with None: no shrink on any of them)",
     )
     noisy_padding: NoisyPadding = _opt(
         NoisyPadding.STRAYS,

@@ -91,8 +91,8 @@ def test_noisy_padding_rules():
 
 def test_curved_patches_shrink_only_on_sparse_clouds():
     """With ``shrink_only_sparse`` the paper's s < 1 on curved patches applies
-    where the cloud is as sparse as its grid; on a denser cloud no patch radius
-    falls below r0. Off (the default) it is the paper's rule everywhere."""
+    where the cloud is as sparse as its grid; on a denser cloud (here without the
+    edge rule) no patch radius falls below r0. Off it is the paper's rule everywhere."""
     pts = _noisy_sheet(noise=0.0)
     cfg = ReconstructConfig.from_flat(
         resolution=96, outliers="off", scale_k=0, shrink_only_sparse=True, edge_offset=None
@@ -107,7 +107,10 @@ def test_curved_patches_shrink_only_on_sparse_clouds():
     dense, st_dense = radii(cfg, 0.5 * grid.h)
     sparse, st_sparse = radii(cfg, 2.0 * grid.h)
     paper, st_paper = radii(
-        ReconstructConfig().replace(resolution=96, outliers="off", scale_k=0), 0.5 * grid.h
+        ReconstructConfig().replace(
+            resolution=96, outliers="off", scale_k=0, shrink_only_sparse=False
+        ),
+        0.5 * grid.h,
     )
     assert dense.min() >= r0 * (1 - 1e-9) and not st_dense["curved_shrink"]
     assert sparse.min() < 0.9 * r0 and st_sparse["curved_shrink"]
