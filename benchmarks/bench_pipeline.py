@@ -111,6 +111,11 @@ def _run_ours(path: Path, gt, cfg, *, patch_only: bool) -> dict:
         wall = time.perf_counter() - t
         return {"error": str(exc), "total": wall, "cpu": time.process_time() - c, "cd": math.inf}
     wall, cpu = time.perf_counter() - t, time.process_time() - c
+    return _row(res, wall, cpu, gt, patch_only=patch_only)
+
+
+def _row(res, wall: float, cpu: float, gt, *, patch_only: bool) -> dict:
+    """The table row of one reconstruction (``bench_gpu`` shares it)."""
     rep = res.report
     tm = rep["timings"]
     stages = rep.get("stages") or {}  # a tiled run (large auto grid) reports per tile
