@@ -73,12 +73,12 @@ def _run(path: Path, gt, device: str, flat: dict) -> tuple[dict, object]:
 
     cfg = ReconstructConfig.from_flat(device=device, **flat)
     _reset_memory(device)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     try:
         res = R.reconstruct(path, cfg)
     except R.ReconstructionError as exc:  # a failure is a result, never dropped
         return {"error": str(exc), "total": time.perf_counter() - t, "cd": math.inf}, None
-    row = BP._row(res, time.perf_counter() - t, 0.0, gt, patch_only=False)
+    row = BP._row(res, time.perf_counter() - t, time.process_time() - c, gt, patch_only=False)
     row["peak_gpu_bytes"] = _peak_memory(device)
     row["voxel"] = (res.report.get("grid") or {}).get("voxel")
     return row, res
@@ -101,10 +101,6 @@ def mesh_gap(a, b, *, n: int = 20_000, seed: int = 0) -> tuple[float, float]:
     return float(d.mean()), float(np.percentile(d, 99))
 
 
-def _fmt(x, spec: str) -> str:
-    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
-
-
 def _table(rows: list[dict], ref: str, dev: str) -> str:
     head = (
         "| shape | variant | device | n | patch s | udf s | extract s | total s | evals | q/s "
@@ -118,15 +114,15 @@ def _table(rows: list[dict], ref: str, dev: str) -> str:
             last = name == "dev"
             lines.append(
                 f"| {r['shape']} | {r['variant']} | {which} | {o.get('resolution', '-')} "
-                f"| {_fmt(o.get('patch'), '.2f')} | {_fmt(o.get('udf'), '.2f')} "
-                f"| {_fmt(o.get('extract'), '.2f')} | {_fmt(o.get('total'), '.2f')} "
-                f"| {o.get('evaluated', 0):,} | {_fmt(o.get('udf_qps'), ',.0f')} "
-                f"| {_fmt(None if mem is None else mem / 2**20, '.0f')} "
-                f"| {_fmt(o.get('cd'), '.4f')} | {_fmt(o.get('f1_0.005'), '.3f')} "
-                f"| {_fmt(r['gap_mean_voxels'] if last else None, '.3f')} "
-                f"| {_fmt(r['gap_p99_voxels'] if last else None, '.3f')} "
+                f"| {BP._f(o.get('patch'), '.2f')} | {BP._f(o.get('udf'), '.2f')} "
+                f"| {BP._f(o.get('extract'), '.2f')} | {BP._f(o.get('total'), '.2f')} "
+                f"| {o.get('evaluated', 0):,} | {BP._f(o.get('udf_qps'), ',.0f')} "
+                f"| {BP._f(None if mem is None else mem / 2**20, '.0f')} "
+                f"| {BP._f(o.get('cd'), '.4f')} | {BP._f(o.get('f1_0.005'), '.3f')} "
+                f"| {BP._f(r['gap_mean_voxels'] if last else None, '.3f')} "
+                f"| {BP._f(r['gap_p99_voxels'] if last else None, '.3f')} "
                 f"| {('yes' if r['agree'] else 'NO') if last else ''} "
-                f"| {_fmt(r['total_ratio'] if last else None, '.2f')} |"
+                f"| {BP._f(r['total_ratio'] if last else None, '.2f')} |"
             )
     return "\n".join(lines)
 
@@ -228,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     agree = sum(r["agree"] for r in rows)
     print(
         f"\nmedian total {a.device}/{a.reference}: "
-        f"{_fmt(float(np.median(ratios)) if ratios else None, '.2f')}; "
+        f"{BP._f(float(np.median(ratios)) if ratios else None, '.2f')}; "
         f"meshes agree on {agree} of {len(rows)}; {(time.perf_counter() - t_all) / 60:.1f} min"
     )
     if a.out:

@@ -93,13 +93,9 @@ def neighbourhood_variation(
     out = np.zeros((len(noises), m))
     for s in range(0, m, _CHUNK):
         sl = slice(s, min(s + _CHUNK, m))
-        within = neighbours.dist[sl] <= r[sl, None]
-        cnt = within.sum(axis=1)
+        row, ids, cnt = _pairs_within(neighbours, r, sl)
         if cnt.max(initial=0) < 3:
             continue
-        # only the (query, point) pairs inside the radius: no padding to the longest list
-        row, col = np.nonzero(within)
-        ids = neighbours.index[sl][row, col]
         # centre on each query's nearest point: small numbers, no cancellation below
         ref = pts[neighbours.index[sl][:, 0].clip(max=len(pts) - 1)]
         p = np.take(pts, ids, axis=0) - np.take(ref, row, axis=0)
@@ -151,12 +147,9 @@ def tangential_offset(
     out = np.zeros(m)
     for s in range(0, m, _CHUNK):
         sl = slice(s, min(s + _CHUNK, m))
-        within = neighbours.dist[sl] <= r[sl, None]
-        cnt = within.sum(axis=1)
-        row, col = np.nonzero(within)
+        row, ids, cnt = _pairs_within(neighbours, r, sl)
         if len(row) == 0:
             continue
-        ids = neighbours.index[sl][row, col]
         p = np.take(pts, ids, axis=0) - np.take(q[sl], row, axis=0)  # query at the origin
         mean, cov = _moments(p, row, len(cnt), np.ones(len(row)))
         normal = np.linalg.eigh(cov)[1][:, :, 0]
@@ -164,6 +157,17 @@ def tangential_offset(
         ok = cnt >= 3
         out[sl] = np.where(ok, np.linalg.norm(along, axis=1) / np.maximum(r[sl], 1e-12), 0.0)
     return out
+
+
+def _pairs_within(
+    neighbours: Neighbours, r: np.ndarray, sl: slice
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (query row, point id) pairs of the queries ``sl`` whose points lie
+    within their radius ``r``, and each query's count: only those pairs, no
+    padding to the longest list."""
+    within = neighbours.dist[sl] <= r[sl, None]
+    row, col = np.nonzero(within)
+    return row, neighbours.index[sl][row, col], within.sum(axis=1)
 
 
 #: ``neighbourhood_variation(robust=True)`` drops points beyond this many sqrt(l0),

@@ -172,7 +172,7 @@ def extract_mesh(
     if support is not None and len(support):
         sup = (np.asarray(support, dtype=np.float64) - lo) / h  # grid-index units
     tol = (support_tolerance if support_tolerance is not None else 2.0 * h) / h
-    restore_tol = tol if restore_tolerance is None else restore_tolerance / h
+    restore_tol = tol if restore_tolerance is None else min(tol, restore_tolerance / h)
     for i, level in enumerate(levels):
         if i + 1 < len(levels) and not np.any(vol < level * h):
             tried.append({"iso": level, "kept_fraction": 0.0})  # nothing below: next level
@@ -216,7 +216,7 @@ def extract_mesh(
     if sup is not None:
         if cut:
             faces, info["restored_supported_faces"] = _restore_supported(
-                x, faces, dropped, sup, min(tol, restore_tol), min_support
+                x, faces, dropped, sup, restore_tol, min_support
             )
     x, faces = _cleanup(
         x, faces, min_component=min_component, support=sup, tol=tol, min_support=min_support
