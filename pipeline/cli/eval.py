@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -58,6 +59,14 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
         "weights on a suite with everything else at the defaults",
     )
     p.add_argument(
+        "--options",
+        type=_json_object,
+        metavar="JSON",
+        help="ours' reconstruction options as a JSON object of flat option names (as in "
+        "a job's options), e.g. '{\"restore_tolerance\": 1.0}': a candidate default judged "
+        "on a suite, both modes, with everything else at the defaults",
+    )
+    p.add_argument(
         "--merge",
         nargs="+",
         default=None,
@@ -104,6 +113,17 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
     return p
 
 
+def _json_object(text: str) -> dict:
+    """``--options``: a JSON object; anything else is a usage error, not a traceback."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"not a JSON object: {text!r}")
+    return value
+
+
 def _command_line(args: argparse.Namespace, suite: str) -> str:
     """The command as typed (for the report), or a reconstruction of it when called in-process."""
     if sys.argv[1:2] == ["eval"]:
@@ -116,6 +136,8 @@ def _command_line(args: argparse.Namespace, suite: str) -> str:
         parts.append(f"--resolution {args.resolution}")
     if args.weights:
         parts.append(f"--weights {args.weights}")
+    if args.options:
+        parts.append("--options " + shlex.quote(json.dumps(args.options)))
     return "geola eval " + " ".join(parts)
 
 
@@ -239,6 +261,7 @@ def _run(args: argparse.Namespace) -> int:
         resolution=args.resolution,
         device=args.device,
         weights=args.weights,
+        options=args.options,
         budget_s=None if args.budget_min is None else args.budget_min * 60,
         peer_timeout_s=args.peer_timeout,
         scans=False if args.no_scans else None,
@@ -253,7 +276,7 @@ def _run(args: argparse.Namespace) -> int:
             rec = load_records(out / "records.json")
             meta = rec.get("meta", {})
             # keep what the run recorded (machine, threads, commit, command)
-            for key in ("not_run", "machine", "git", "command"):
+            for key in ("not_run", "machine", "git", "command", "options"):
                 if key in meta:
                     cfg.extra[key] = meta[key]
             if rec.get("partial"):

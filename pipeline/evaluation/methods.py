@@ -70,6 +70,7 @@ def run_method(
     device: str = "auto",
     peer_timeout_s: float | None = None,
     weights: str | None = None,
+    options: dict | None = None,
 ) -> MethodRun:
     """Run one named method; any exception is caught and recorded as a failure.
 
@@ -86,6 +87,10 @@ def run_method(
     weights : str, optional
         Ours' UDF weights file (default: the shipped one); candidate weights are
         judged on the suites with everything else at the defaults.
+    options : dict, optional
+        Ours' flat reconstruction options over the defaults, other than ``mode``,
+        ``resolution`` and ``device`` (the method and the arguments above); the
+        peers ignore them.
     """
     from pipeline.evaluation.peers import PEER_TIMEOUT_S, PEERS, run_peer
 
@@ -98,6 +103,7 @@ def run_method(
                 resolution=resolution,
                 device=device,
                 weights=weights,
+                **(options or {}),
             )
         if method in PEERS:
             r = run_peer(method, points, timeout_s=peer_timeout_s or PEER_TIMEOUT_S)

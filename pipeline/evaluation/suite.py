@@ -57,6 +57,7 @@ class SuiteConfig:
     budget_s: float | None = None
     peer_timeout_s: float | None = None
     weights: str | None = None  # ours' UDF weights (None: the shipped default)
+    options: dict | None = None  # ours' flat reconstruction options over the defaults
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -78,6 +79,17 @@ class SuiteConfig:
             raise ValueError(f"unknown methods {bad}; choose from {', '.join(METHODS)}")
         if self.weights and not Path(self.weights).is_file():
             raise ValueError(f"weights file not found: {self.weights}")
+        if self.options:
+            from pipeline.config import ReconstructConfig
+
+            own = sorted(set(self.options) & {"mode", "resolution", "device", "weights"})
+            if own:
+                raise ValueError(
+                    f"options {own} have their own arguments (--methods, --resolution, "
+                    "--device, --weights)"
+                )
+            # ConfigError (a ValueError) names an unknown option or a bad value
+            ReconstructConfig.from_flat(self.options)
 
 
 def find_shapes(meshes_dir: Path, shapes: Sequence[str] | None) -> list[Path]:
@@ -213,6 +225,7 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
                     device=cfg.device,
                     peer_timeout_s=cfg.peer_timeout_s,
                     weights=cfg.weights,
+                    options=cfg.options,
                 )
                 metrics = mesh_metrics(_mesh(run), gt)
                 rec = _record(shape, variant, run, metrics)
@@ -239,7 +252,12 @@ def _dump_partial(out: Path, cfg: SuiteConfig, records, floors, t_start, scans) 
     write_json(
         {
             "suite": cfg.name,
-            "meta": {"command": cfg.command, "resolution": cfg.resolution, **cfg.extra},
+            "meta": {
+                "command": cfg.command,
+                "resolution": cfg.resolution,
+                **({"options": cfg.options} if cfg.options else {}),
+                **cfg.extra,
+            },
             "scans": scans,
             "partial": True,
             "elapsed_s": time.perf_counter() - t_start,
@@ -367,6 +385,7 @@ def write_report(
         "variants": variants,
         "methods": methods,
         "shapes": sorted(floors),
+        **({"options": cfg.options} if cfg.options else {}),
         "runtime_s": runtime,
         "machine": machine(),
         "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),

@@ -68,3 +68,42 @@ def test_weights_reach_ours():
     assert run.info["model"]["name"] == "losf-lidar3"
     default = run_method("ours_adaptive", pts, resolution=32)
     assert default.info["model"]["name"] != "losf-lidar3"
+
+
+def test_cli_rejects_bad_options(tmp_path, capsys):
+    """``--options`` is checked before anything runs: not JSON, not an object, an
+    unknown option, or one that has its own argument is a usage error, not a traceback."""
+    for text, said in [
+        ("{restore", "not JSON"),
+        ("[1]", "not a JSON object"),
+        ('{"no_such_option": 1}', "no_such_option"),
+        ('{"mode": "baseline"}', "--methods"),
+    ]:
+        try:
+            code = main(["eval", "--quick", "--options", text, "--out", str(tmp_path)])
+        except SystemExit as exc:  # argparse's usage error
+            code = exc.code
+        assert code == 2, text
+        assert said in capsys.readouterr().err, text
+
+
+def test_options_reach_ours_and_the_record(tmp_path):
+    """``--options`` judges a candidate default: ours runs with it (here without the
+    cut, so the double cover stays: about twice the faces), and the report says so."""
+    import numpy as np
+
+    from pipeline.evaluation.methods import run_method
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(3000, 3))
+    pts = 0.35 * pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    base = run_method("ours_adaptive", pts, resolution=32)
+    off = run_method("ours_adaptive", pts, resolution=32, options={"cut": False})
+    assert base.error is None and off.error is None, (base.error, off.error)
+    assert len(off.faces) > 1.5 * len(base.faces)
+
+    cfg = SuiteConfig.named(
+        "quick", meshes_dir=MESHES, scans_dir=None, out=tmp_path, budget_s=0.0,
+        options={"restore_tolerance": 1.0}, command="t",
+    )  # fmt: skip
+    assert run_suite(cfg, log=lambda s: None)["meta"]["options"] == {"restore_tolerance": 1.0}
