@@ -36,6 +36,7 @@ __all__ = [
     "LayerChoice",
     "Mode",
     "OPTIONS",
+    "FineSupport",
     "OutlierMode",
     "RadiusConfig",
     "ReconstructConfig",
@@ -140,6 +141,20 @@ class OutlierMode(StrEnum):
         return PLANE_RATIO if self is OutlierMode.PLANE else None
 
 
+class FineSupport(StrEnum):
+    """Where the adaptive field stops at the fine sites that the coarse sites'
+    selection rule rejects (:func:`pipeline.queries.supported_sites`: more than
+    ``min_neighbours`` points within r0 or the data's scale), as the baseline's
+    does at every site: ``strays``, on clouds the outlier step dropped points
+    from (the strays left near the surfaces are thin sets the fill would join
+    into sheets and blobs); ``always``; ``off``, the paper's fill between
+    selected coarse sites whatever lies around them."""
+
+    STRAYS = "strays"
+    ALWAYS = "always"
+    OFF = "off"
+
+
 #: residual / plane RMS beyond which ``outliers=plane`` drops a point: on the
 #: clean and noisy EVAL clouds of the cube without bottom and the chair, 0-2 and
 #: 24-33 points of 50k pass 4 (Gaussian tails), against 25-36 % of the strays
@@ -232,6 +247,15 @@ class SamplingConfig:
         "occupy on one max_resolution grid (the work grows with them)",
     )
     min_neighbours: int = _opt(5, "a query needs more than this many points within r0 (LoSF: 5)")
+    fine_support: FineSupport = _opt(
+        FineSupport.STRAYS,
+        "adaptive: where the field stops at the fine sites with min_neighbours or fewer points "
+        "within their selection radius (set far, as the baseline's unselected sites): 'strays' "
+        "(on clouds the outlier step dropped points from: the strays left by it are thin sets "
+        "the fill joins into blobs; EVAL outliers wallhole CD x100 0.334 -> 0.326), 'always', "
+        "'off' (the paper's fill between selected coarse sites; on clouds without strays a "
+        "thin region's few points are surface: sparse truck 0.378 with it off, 0.390 on)",
+    )
     gather_k: int = _opt(256, "nearest points gathered per query (patches subsample them)")
     refine_threshold: float | None = _opt(
         0.05, "adaptive: coarse queries with sigma above this refine their 3x3x3 block (None: off)"
@@ -291,6 +315,9 @@ class SamplingConfig:
         if isinstance(rn, bool) or not isinstance(rn, int | float) or not 0 <= rn < math.inf:
             _fail("refine_near", rn, "a finite number >= 0 (0: off)")
         object.__setattr__(self, "outliers", _enum(OutlierMode, "outliers", self.outliers))
+        object.__setattr__(
+            self, "fine_support", _enum(FineSupport, "fine_support", self.fine_support)
+        )
         if self.near_pass_sites not in ("all", "edges"):
             _fail("near_pass_sites", self.near_pass_sites, "all or edges")
         if not isinstance(self.refine_near_always, bool):
@@ -456,11 +483,12 @@ class ExtractConfig:
         "up to twice that close, wider ones stay open (none: keep all)",
     )
     restore_tolerance: float | None = _opt(
-        1.5,
+        1.0,
         "after the cut, dropped cover faces come back next to input points farther than this "
         "many voxels from the kept ones (at most the self-check's tolerance, 2 x max(spacing, "
-        "voxel)): the far side of a plate a few voxels thick; None: the self-check's tolerance "
-        "(the previous rule)",
+        "voxel)): the far side of a plate a few voxels thick (16 EVAL sparse clouds, mean CD "
+        "x100 / F1 with 1.5: adaptive 0.2531 / 0.9309 -> 0.2521 / 0.9318, baseline 0.2547 -> "
+        "0.2540); None: the self-check's tolerance (the previous rule)",
     )
     snap: bool = _opt(True, "move vertices onto local fits of the input points (sub-voxel)")
     snap_fit: SnapFit = _opt(

@@ -42,6 +42,7 @@ from .queries import (
     near_surface_neighbours,
     point_scales,
     refinement_sites,
+    supported_sites,
 )
 from .radius import RadiusSchedule, fit_schedule
 from .scale import is_noisy, is_sparse
@@ -88,6 +89,9 @@ class QueryPlan:
     #: Adaptive: the patch radius and padding rule a fine site inherits from its
     #: coarse cell (the :func:`near_zero_plan` of the same run reads it).
     site_radius: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    #: Adaptive: whether fine sites pass the selection rule the coarse sites were
+    #: chosen by (:func:`pipeline.queries.supported_sites`), for ``fine_support``.
+    site_supported: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 def site_keys(
@@ -118,15 +122,23 @@ def _sigma_noises(cfg: ReconstructConfig, noise: float) -> tuple[float, float]:
 
 
 def _coarse_sigma(
-    pts: np.ndarray, tree: cKDTree, grid: Grid, cfg: ReconstructConfig, noise: float = 0.0
+    pts: np.ndarray,
+    tree: cKDTree,
+    grid: Grid,
+    cfg: ReconstructConfig,
+    noise: float = 0.0,
+    point_scale: np.ndarray | None = None,
 ) -> tuple[np.ndarray, Neighbours, np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
     """Near-surface coarse sites, their neighbour lists (gathered to the largest
     radius), their data scale, and their surface variation sigma for the radius
     schedule and for the refinement test (over the same scale as the selection:
     max(r0, data scale); ``noise`` taken off by ``cfg``'s sigma rule, see
-    :func:`pipeline.curvature.neighbourhood_variation`)."""
+    :func:`pipeline.curvature.neighbourhood_variation`); ``point_scale``: the
+    points' :func:`_point_scale` when already known."""
     s = cfg.sampling
     t = time.perf_counter()
+    if point_scale is None:
+        point_scale = _point_scale(pts, tree, cfg)
     found = list(
         near_surface_neighbours(
             pts,
@@ -137,7 +149,7 @@ def _coarse_sigma(
             gather_radius=cfg.r0 * cfg.radius.max_factor,
             k=s.gather_k,
             min_neighbours=s.min_neighbours,
-            point_scale=_point_scale(pts, tree, cfg),
+            point_scale=point_scale,
         )
     )
     if not found:
@@ -202,7 +214,10 @@ def _adaptive(
     spacing: float,
 ) -> QueryPlan:
     r0, k = cfg.r0, cfg.sampling.gather_k
-    coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(pts, tree, grid, cfg, noise)
+    point_scale = _point_scale(pts, tree, cfg)
+    coarse, nb, scale, sigma, sigma_refine, seconds = _coarse_sigma(
+        pts, tree, grid, cfg, noise, point_scale
+    )
     t = time.perf_counter()
     sched = _schedule(sigma, cfg)
     noisy = is_noisy(noise, grid.h)
@@ -253,6 +268,15 @@ def _adaptive(
         r = np.where(row >= 0, radius[np.maximum(row, 0)], fallback)
         return r, np.where(row >= 0, duplicate[np.maximum(row, 0)], False)
 
+    def site_supported(sites: np.ndarray) -> np.ndarray:
+        return supported_sites(
+            tree,
+            grid.xyz(sites),
+            radius=r0,
+            min_neighbours=cfg.sampling.min_neighbours,
+            point_scale=point_scale,
+        )
+
     stages = {
         "r0": r0,
         "coarse_queries": int(n_coarse),
@@ -275,7 +299,12 @@ def _adaptive(
         "noise_floored_queries": int((floor > np.maximum(r0 * s_of, scale)).sum()),
     }
     return QueryPlan(
-        chunks, stages, seconds, total=n_coarse + len(children), site_radius=site_radius
+        chunks,
+        stages,
+        seconds,
+        total=n_coarse + len(children),
+        site_radius=site_radius,
+        site_supported=site_supported,
     )
 
 

@@ -33,6 +33,7 @@ __all__ = [
     "near_surface_sites",
     "near_surface_neighbours",
     "point_scales",
+    "supported_sites",
     "gather_neighbours",
     "refinement_sites",
 ]
@@ -380,6 +381,38 @@ def near_surface_sites(
         )
     ]
     return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def supported_sites(
+    tree: cKDTree,
+    xyz: np.ndarray,
+    *,
+    radius: float,
+    min_neighbours: int,
+    point_scale: np.ndarray | None = None,
+    workers: int = -1,
+) -> np.ndarray:
+    """Whether each of the positions ``xyz`` passes the near-surface selection of
+    :func:`near_surface_neighbours`: more than ``min_neighbours`` points within
+    max(``radius``, the ``point_scale`` of its nearest point).
+
+    Why: the adaptive grid selects only its coarse sites by that rule; the fine
+    sites between them are refined or filled whatever data lies around them,
+    where the baseline's field stops (FAR) at every fine site the rule rejects.
+    Asked here of those fine sites, the two modes stop the field at the same
+    data. One kNN search of ``min_neighbours + 1`` points per position: the
+    rule holds where the last of them is within the selection radius.
+    """
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    n = tree.n
+    if n <= min_neighbours or len(xyz) == 0:
+        return np.zeros(len(xyz), dtype=bool)
+    d, i = tree.query(xyz, k=min_neighbours + 1, workers=workers)
+    d, i = d.reshape(len(xyz), -1), i.reshape(len(xyz), -1)
+    sel = np.full(len(xyz), float(radius))
+    if point_scale is not None:
+        sel = np.maximum(np.asarray(point_scale, dtype=np.float64)[i[:, 0]], radius)
+    return d[:, min_neighbours] <= sel * (1 + 1e-6)
 
 
 def gather_neighbours(

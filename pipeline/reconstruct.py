@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .config import AUTO, Mode, OutlierMode, ReconstructConfig
+from .config import AUTO, FineSupport, Mode, OutlierMode, ReconstructConfig
 from .errors import ReconstructionError
 from .fill import fill_grid, scatter_values
 from .io import MIN_POINTS, PointCloud, PointCloudError, read_points
@@ -289,6 +289,40 @@ def _evaluate_near_zero(
     return both, int(len(second.sites))
 
 
+#: The fine sites below this many voxels are asked the support rule
+#: (``fine_support``): the extractor's highest iso-value is 2 voxels, so a site
+#: above 3 never holds the surface whatever its neighbours.
+SUPPORT_BAND_VOXELS = 3.0
+
+
+def _stops_at_support(cfg: ReconstructConfig, data: DataScale) -> bool:
+    """Whether this run's adaptive field stops at unsupported fine sites."""
+    rule = cfg.sampling.fine_support
+    if cfg.mode is not Mode.ADAPTIVE or rule is FineSupport.OFF:
+        return False
+    return rule is FineSupport.ALWAYS or data.strays
+
+
+def _stop_unsupported(udf: np.ndarray, plan: QueryPlan, grid: Grid) -> int:
+    """Set far, in place, the near-zero fine sites that the coarse sites' selection
+    rule rejects (:attr:`QueryPlan.site_supported`); how many.
+
+    Why: the baseline evaluates only the fine sites with enough points around
+    them and its field stops (FAR) at every other; the adaptive grid refines and
+    fills between its selected coarse sites whatever lies there. Where strays
+    remain near a surface (EVAL outliers: clamped to planes 0.02 off a CAD
+    part's faces, 25-75 % of them kept by the outlier step) the fill joins them
+    into blobs the cut keeps (the wallhole: 1.6 % of the mesh farther than 0.01
+    from the GT, 0.7 % with this step, the baseline 0.4 %)."""
+    flat = udf.reshape(-1)
+    near = np.flatnonzero(flat < SUPPORT_BAND_VOXELS * grid.h)
+    if len(near) == 0 or plan.site_supported is None:
+        return 0
+    drop = near[~plan.site_supported(near)]
+    flat[drop] = FAR
+    return int(len(drop))
+
+
 def _voxels(n: float | None, h: float) -> float | None:
     """``n`` voxels in unit-cube units (None stays None)."""
     return None if n is None else float(n) * h
@@ -378,6 +412,8 @@ def _mesh_on_grid(
         n_filled -= n_near
         plan.stages["near_zero_sites"] = n_near  # filled sites the pass evaluated
     t = time.perf_counter()
+    if _stops_at_support(cfg, data):
+        plan.stages["unsupported_sites"] = _stop_unsupported(udf, plan, grid)
     blur = smoothing_sigma(cfg.extract.smooth, data.noise, grid.h)
     udf = smooth_field(udf, blur, grid.h)
     udf_time = ev.udf_seconds + fill_time + time.perf_counter() - t

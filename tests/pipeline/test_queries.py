@@ -10,7 +10,9 @@ from pipeline.queries import (
     gather_neighbours,
     near_surface_neighbours,
     near_surface_sites,
+    point_scales,
     refinement_sites,
+    supported_sites,
 )
 
 
@@ -46,6 +48,27 @@ def test_near_surface_matches_brute_force(step):
     got = near_surface_sites(pts, cKDTree(pts), grid, step=step, radius=r, min_neighbours=5)
     np.testing.assert_array_equal(got, _brute(pts, grid, step, r, 5))
     assert len(got) > 100
+
+
+@pytest.mark.parametrize("scaled", [False, True])
+def test_supported_sites_is_the_selection_rule(scaled):
+    """Asked of every fine site, :func:`supported_sites` keeps exactly the sites
+    :func:`near_surface_neighbours` selects, with and without the data scale
+    (a dense disc and a thin strip beside it, so the scale widens some radii)."""
+    rng = np.random.default_rng(4)
+    disc = rng.uniform(-0.3, 0.3, (4000, 2))
+    strip = np.c_[rng.uniform(0.32, 0.45, 150), rng.uniform(-0.3, 0.3, 150)]
+    pts = np.c_[np.r_[disc, strip], np.zeros(4150)]
+    tree, grid, r = cKDTree(pts), Grid.for_resolution(32), 0.04
+    scale = point_scales(pts, tree, k=16, factor=1.5, cap=3 * r) if scaled else None
+    chosen = np.concatenate(
+        [s for s, _, _ in near_surface_neighbours(pts, tree, grid, step=1, radius=r,
+                                                  point_scale=scale)]
+    )  # fmt: skip
+    every = np.arange(grid.n**3)
+    ok = supported_sites(tree, grid.xyz(every), radius=r, min_neighbours=5, point_scale=scale)
+    np.testing.assert_array_equal(np.flatnonzero(ok), chosen)
+    assert 100 < len(chosen) < grid.n**3 // 4
 
 
 def test_neighbour_lists_are_sorted_and_complete():

@@ -13,11 +13,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from pipeline.config import ExtractConfig
 from pipeline.extract import extract_mesh
 from tests.pipeline.extract import shapes as S
 
 N = 48
 H = 1.0 / (N - 1)
+#: the shipped tolerance, in this grid's units
+TOL = ExtractConfig().restore_tolerance * H
 
 
 @pytest.mark.parametrize("gap", [1.5, 2.5])
@@ -40,7 +43,7 @@ def test_the_far_sheet_of_a_thin_plate_comes_back(gap: float) -> None:
 
     lost, restored_loose = bare(None)
     assert lost > 1000 and restored_loose == 0  # one sheet's points: the old rule
-    left, restored = bare(1.5 * H)
+    left, restored = bare(TOL)
     assert left == 0 and restored > 1000
 
 
@@ -54,6 +57,6 @@ def test_a_single_sheet_gets_no_second_layer() -> None:
         device="cpu",
         support=pts,
         support_tolerance=4 * H,
-        restore_tolerance=1.5 * H,
+        restore_tolerance=TOL,
     )
     assert r.info["restored_supported_faces"] == 0
