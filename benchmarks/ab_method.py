@@ -93,9 +93,9 @@ def main() -> int:
             r = [x for x in rows if x["config"] == name and x["variant"] == variant]
             if not r:
                 continue
-            cd = np.mean([x["cd"] for x in r])
+            cd = np.mean([x["cd"] for x in r])  # mesh_metrics' cd is already x100
             print(
-                f"| {name} | {variant} | {len(r)} | {100 * cd:.3f} | "
+                f"| {name} | {variant} | {len(r)} | {cd:.4f} | "
                 f"{np.mean([x['f1'] for x in r]):.3f} | {np.mean([x['nc'] for x in r]):.3f} | "
                 f"{sum(x['status'] != 'ok' for x in r)} | {np.mean([x['seconds'] for x in r]):.1f} |"
             )

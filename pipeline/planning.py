@@ -241,10 +241,17 @@ def _adaptive(
     parents = np.flatnonzero(sigma_refine > (np.inf if thr is None else thr))
     children, owner = refinement_sites(grid, coarse[parents], priority=sigma_refine[parents])
     prow = parents[owner]  # coarse row of each child's parent
+    # children in order of their radius, and each chunk gathers only as far as its
+    # own largest: the widest patch of the cloud (a stray's, thin data's) no longer
+    # widens every child's search (the EVAL outliers truck: patch stage 45 s -> 13 s,
+    # docs/adaptive.md session 13). A child with fewer than min_neighbours + 1 points
+    # within its radius takes its nearest ones from that reach (patches._selection),
+    # which is now about its own radius instead of the cloud's widest
+    by_radius = np.argsort(radius[prow], kind="stable")
+    children, prow = children[by_radius], prow[by_radius]
     seconds["radius_refine"] = time.perf_counter() - t
     n_coarse = len(coarse)
     child_radius, child_dup = radius[prow], duplicate[prow]
-    r_child = float(child_radius.max()) if len(prow) else r0
 
     def chunks() -> Iterator[QueryChunk]:
         for s in range(0, n_coarse, CHUNK):
@@ -254,6 +261,8 @@ def _adaptive(
             sl = slice(s, min(s + CHUNK, len(children)))
             # children are searched in the tree (not from the parent's list): their
             # radius is the parent's, so the search finds few points and is cheap
+            # as long as the chunk's radii are alike (sorted above)
+            r_child = float(child_radius[sl].max())
             cnb = gather_neighbours(tree, grid.xyz(children[sl]), radius=r_child, k=k)
             yield children[sl], cnb, child_radius[sl], child_dup[sl]
 
@@ -385,6 +394,8 @@ def near_zero_plan(
         raise ValueError("near_zero_plan needs an adaptive plan")
     k = cfg.sampling.gather_k
     radius, duplicate = plan.site_radius(sites)
+    by_radius = np.argsort(radius, kind="stable")  # each chunk gathers to its own largest
+    sites, radius, duplicate = sites[by_radius], radius[by_radius], duplicate[by_radius]
 
     def chunks() -> Iterator[QueryChunk]:
         for s in range(0, len(sites), CHUNK):

@@ -413,7 +413,9 @@ def _mesh_on_grid(
         plan.stages["near_zero_sites"] = n_near  # filled sites the pass evaluated
     t = time.perf_counter()
     if _stops_at_support(cfg, data):
+        t_support = time.perf_counter()
         plan.stages["unsupported_sites"] = _stop_unsupported(udf, plan, grid)
+        plan.seconds["support"] = time.perf_counter() - t_support
     blur = smoothing_sigma(cfg.extract.smooth, data.noise, grid.h)
     udf = smooth_field(udf, blur, grid.h)
     udf_time = ev.udf_seconds + fill_time + time.perf_counter() - t

@@ -63,7 +63,7 @@ def add_parser(subparsers, summary: str) -> argparse.ArgumentParser:
         type=_json_object,
         metavar="JSON",
         help="ours' reconstruction options as a JSON object of flat option names (as in "
-        "a job's options), e.g. '{\"fine_support\": \"off\"}': a candidate default judged "
+        'a job\'s options), e.g. \'{"fine_support": "off"}\': a candidate default judged '
         "on a suite, both modes, with everything else at the defaults",
     )
     p.add_argument(
