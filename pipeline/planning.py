@@ -245,13 +245,15 @@ def _adaptive(
     # own largest: the widest patch of the cloud (a stray's, thin data's) no longer
     # widens every child's search (the EVAL outliers truck: patch stage 45 s -> 13 s,
     # docs/adaptive.md session 13). A child with fewer than min_neighbours + 1 points
-    # within its radius takes its nearest ones from that reach (patches._selection),
-    # which is now about its own radius instead of the cloud's widest
+    # within its radius takes its nearest ones from the widest reach, as before
+    # (patches._selection; _short_lists_reach)
     by_radius = np.argsort(radius[prow], kind="stable")
     children, prow = children[by_radius], prow[by_radius]
     seconds["radius_refine"] = time.perf_counter() - t
     n_coarse = len(coarse)
     child_radius, child_dup = radius[prow], duplicate[prow]
+    reach = float(child_radius.max()) if len(prow) else r0
+    need = cfg.sampling.min_neighbours + 1
 
     def chunks() -> Iterator[QueryChunk]:
         for s in range(0, n_coarse, CHUNK):
@@ -262,8 +264,9 @@ def _adaptive(
             # children are searched in the tree (not from the parent's list): their
             # radius is the parent's, so the search finds few points and is cheap
             # as long as the chunk's radii are alike (sorted above)
-            r_child = float(child_radius[sl].max())
-            cnb = gather_neighbours(tree, grid.xyz(children[sl]), radius=r_child, k=k)
+            xyz = grid.xyz(children[sl])
+            cnb = gather_neighbours(tree, xyz, radius=float(child_radius[sl].max()), k=k)
+            cnb = _short_lists_reach(tree, xyz, cnb, child_radius[sl], reach, need)
             yield children[sl], cnb, child_radius[sl], child_dup[sl]
 
     def site_radius(sites: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -315,6 +318,29 @@ def _adaptive(
         site_radius=site_radius,
         site_supported=site_supported,
     )
+
+
+def _short_lists_reach(
+    tree: cKDTree,
+    xyz: np.ndarray,
+    nb: Neighbours,
+    radius: np.ndarray,
+    reach: float,
+    need: int,
+) -> Neighbours:
+    """``nb`` with the lists holding fewer than ``need`` points within their
+    ``radius`` replaced by their ``need`` nearest points within ``reach``: a
+    patch that short is padded from its nearest points wherever its list reaches
+    (:func:`pipeline.patches._selection`), so this keeps those patches what they
+    were when every child was gathered to the widest radius, while the others
+    gather only to their chunk's."""
+    short = np.flatnonzero(nb.count_within(radius) < need)
+    if len(short) == 0:
+        return nb
+    far = gather_neighbours(tree, xyz[short], radius=reach, k=need)
+    keep = np.setdiff1d(np.arange(len(nb)), short, assume_unique=True)
+    both = Neighbours.concat([nb.take(keep), far], sentinel=tree.n)
+    return both.take(np.argsort(np.concatenate([keep, short]), kind="stable"))
 
 
 def _edge_queries(
@@ -394,8 +420,6 @@ def near_zero_plan(
         raise ValueError("near_zero_plan needs an adaptive plan")
     k = cfg.sampling.gather_k
     radius, duplicate = plan.site_radius(sites)
-    by_radius = np.argsort(radius, kind="stable")  # each chunk gathers to its own largest
-    sites, radius, duplicate = sites[by_radius], radius[by_radius], duplicate[by_radius]
 
     def chunks() -> Iterator[QueryChunk]:
         for s in range(0, len(sites), CHUNK):
