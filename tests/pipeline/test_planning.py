@@ -137,3 +137,41 @@ def test_without_the_shrink_the_edge_of_the_scan_keeps_it():
     # the shrunk ones (and their refinement children) are at the rim
     rim = np.abs(xyz[:, :2]).max(axis=1) > 0.4 - 1.5 * cfg.r0
     assert rim[shrunk].all()
+
+
+def test_short_lists_keep_the_widest_reach():
+    """Children gathered only to their own radius, their short lists again to the
+    widest reach: every patch (patches._selection's prefix of each list) is the one
+    a gather of all of them to the widest radius gives."""
+    from pipeline.patches import _selection
+    from pipeline.planning import _short_lists_reach
+    from pipeline.queries import Neighbours, gather_neighbours
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-0.5, 0.5, (4000, 3)) * [1, 1, 0.05]
+    tree = cKDTree(pts)
+    xyz = rng.uniform(-0.55, 0.55, (500, 3)) * [1, 1, 0.2]
+    radius = rng.choice([0.02, 0.03, 0.2], 500, p=[0.6, 0.38, 0.02])
+    need = 6
+    order = np.argsort(radius, kind="stable")  # as planned: chunks of alike radii
+    xyz, radius = xyz[order], radius[order]
+    wide = gather_neighbours(tree, xyz, radius=float(radius.max()), k=64)
+    parts = []
+    for s in range(0, 500, 100):
+        sl = slice(s, s + 100)
+        nb = gather_neighbours(tree, xyz[sl], radius=float(radius[sl].max()), k=64)
+        parts.append(_short_lists_reach(tree, xyz[sl], nb, radius[sl], float(radius.max()), need))
+    own = Neighbours.concat(parts, sentinel=len(pts))
+    for nb in (wide, own):
+        nb.counts = _selection(nb, radius, False, need)[0]
+    np.testing.assert_array_equal(wide.counts, own.counts)
+    assert (wide.count_within(radius) < need).sum() > 50  # many short lists
+    plain = Neighbours.concat(
+        [gather_neighbours(tree, xyz[s : s + 100], radius=float(radius[s : s + 100].max()), k=64)
+         for s in range(0, 500, 100)],
+        sentinel=len(pts),
+    )  # fmt: skip
+    assert (_selection(plain, radius, False, need)[0] != wide.counts).any()  # the step matters
+    for i in range(500):
+        c = wide.counts[i]
+        np.testing.assert_array_equal(wide.index[i, :c], own.index[i, :c])
