@@ -54,7 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except OSError as exc:  # a file that vanished, a full disk, no permission: say so
+        print(f"geola {args.command}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

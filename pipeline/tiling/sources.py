@@ -81,11 +81,18 @@ class ScanSource:
         off = None if offset is None else np.asarray(offset, dtype=np.float64)
         return cls(Path(name), format, len(pts), False, _array=pts, _offset=off)
 
+    def _reads_las(self) -> bool:
+        """Whether points come from the LAS/LAZ file itself: not when they are in
+        memory already (:meth:`from_array` keeps the file's format as a label, and
+        its ``path`` is only a name: ``geola reconstruct /some/dir/scan.laz`` that
+        goes to automatic tiles would reopen "scan.laz" in the working folder)."""
+        return self._array is None and self.format in ("las", "laz")
+
     def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[np.ndarray]:
         """Yield (n, 3) float64 chunks in input coordinates, non-finite rows kept."""
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-        if self.format in ("las", "laz"):
+        if self._reads_las():
             import laspy
 
             with laspy.open(self.path) as reader:
@@ -108,7 +115,7 @@ class ScanSource:
 
     def bounds(self, chunk_size: int = DEFAULT_CHUNK) -> np.ndarray:
         """(2, 3) float64 box of the finite points (LAS: from the header)."""
-        if self.format in ("las", "laz"):
+        if self._reads_las():
             import laspy
 
             with laspy.open(self.path) as reader:

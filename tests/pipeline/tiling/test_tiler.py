@@ -232,3 +232,17 @@ def test_invalid_input(tmp_path):
             config=ReconstructConfig.from_flat(resolution=32),
             overlap_voxels=4,
         )
+
+
+def test_a_las_cloud_already_read_is_not_read_again(tmp_path, monkeypatch):
+    """``ScanSource.from_array`` of a LAS/LAZ cloud ``reconstruct`` has read keeps
+    the format as a label: its bounds and chunks come from memory, not from a file
+    of that name in the working folder (``geola reconstruct /dir/scan.laz`` going
+    to automatic tiles died with FileNotFoundError there)."""
+    from pipeline.tiling.sources import ScanSource
+
+    monkeypatch.chdir(tmp_path)  # no scan.laz here
+    pts = np.random.default_rng(0).uniform(0, 10, (1000, 3))
+    src = ScanSource.from_array(pts, name="scan.laz", format="laz")
+    np.testing.assert_allclose(src.bounds(), [pts.min(0), pts.max(0)])
+    np.testing.assert_allclose(np.concatenate(list(src.chunks(300))), pts)
