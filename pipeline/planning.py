@@ -243,7 +243,7 @@ def _adaptive(
     prow = parents[owner]  # coarse row of each child's parent
     # children in order of their radius, and each chunk gathers only as far as its
     # own largest: the widest patch of the cloud (a stray's, thin data's) no longer
-    # widens every child's search (the EVAL outliers truck: patch stage 45 s -> 13 s,
+    # widens every child's search (the EVAL outliers truck: patch stage 45 s -> 19 s,
     # docs/adaptive.md session 13). A child with fewer than min_neighbours + 1 points
     # within its radius takes its nearest ones from the widest reach, as before
     # (patches._selection; _short_lists_reach)

@@ -201,6 +201,8 @@ def run_suite(cfg: SuiteConfig, *, log: Callable[[str], None] = print) -> dict:
     files = find_shapes(cfg.meshes_dir, cfg.shapes)
     cfg.extra.setdefault("git", _git_head())
     cfg.extra.setdefault("machine", machine())
+    if cfg.options:  # the partial dump and the report both carry cfg.extra into meta
+        cfg.extra.setdefault("options", cfg.options)
     t_start = time.perf_counter()
     scans = run_scans(cfg, out, log=log) if cfg.scans and cfg.scans_dir else []
     records: list[dict] = []
@@ -252,12 +254,7 @@ def _dump_partial(out: Path, cfg: SuiteConfig, records, floors, t_start, scans) 
     write_json(
         {
             "suite": cfg.name,
-            "meta": {
-                "command": cfg.command,
-                "resolution": cfg.resolution,
-                **({"options": cfg.options} if cfg.options else {}),
-                **cfg.extra,
-            },
+            "meta": {"command": cfg.command, "resolution": cfg.resolution, **cfg.extra},
             "scans": scans,
             "partial": True,
             "elapsed_s": time.perf_counter() - t_start,
@@ -385,7 +382,6 @@ def write_report(
         "variants": variants,
         "methods": methods,
         "shapes": sorted(floors),
-        **({"options": cfg.options} if cfg.options else {}),
         "runtime_s": runtime,
         "machine": machine(),
         "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
