@@ -42,11 +42,16 @@ FITS = {
     "quadric12": {"fit": "quadric", "k": 12},
     "quadric24": {"fit": "quadric", "k": 24},
 }
+#: extra columns with ``--shifts``: the default quadric with a larger cap on the move
+SHIFT_FIT = {"fit": "quadric"}
 
 
-def unsnapped(stem: str, variant: str, cache: Path | None) -> tuple[dict, trimesh.Trimesh]:
+def unsnapped(
+    stem: str, variant: str, cache: Path | None, mode: str = "adaptive"
+) -> tuple[dict, trimesh.Trimesh]:
     """The default reconstruction with the snap off (vertices, faces, input, voxel, noise)."""
-    path = cache / f"{stem}_{variant}.npz" if cache else None
+    tag = "" if mode == "adaptive" else f"_{mode}"
+    path = cache / f"{stem}_{variant}{tag}.npz" if cache else None
     meshes = _shared_data() / "meshes"
     gt_path = next(p for p in sorted(meshes.iterdir()) if p.stem == stem or p.name == stem)
     gt, _ = normalise_gt(load_gt(gt_path))
@@ -54,13 +59,15 @@ def unsnapped(stem: str, variant: str, cache: Path | None) -> tuple[dict, trimes
         z = np.load(path)
         return {k: z[k] for k in ("v", "f", "pts", "h", "noise")}, gt
     pts = sample_input(gt, variant)
-    res = reconstruct(PointCloud.from_array(pts), ReconstructConfig.from_flat({"snap": False}))
+    res = reconstruct(
+        PointCloud.from_array(pts), ReconstructConfig.from_flat({"snap": False, "mode": mode})
+    )
     rep = res.report
     data = {
         "v": res.vertices,
         "f": res.faces,
         "pts": pts,
-        "h": rep["stages"]["grid"]["h"] / rep["stages"]["unit_cube"]["scale"],
+        "h": rep["grid"]["voxel"],  # in the input units, also for tiled runs
         "noise": rep["grid"]["noise"],
     }
     if path is not None:
@@ -76,45 +83,51 @@ def main() -> int:
     ap.add_argument("--out", default=None, help="JSON lines file (appended)")
     ap.add_argument("--cache", type=Path, default=None, help="folder for the unsnapped meshes")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--modes", nargs="+", default=["adaptive"], help="adaptive and/or baseline")
+    ap.add_argument(
+        "--shifts", nargs="*", type=float, default=[],
+        help="also score the default quadric with these caps on the move (voxels; default 1)",
+    )  # fmt: skip
+    ap.add_argument("--fits", nargs="*", default=list(FITS), help=f"subset of {list(FITS)}")
     a = ap.parse_args()
+    fits = {name: (FITS[name], 1.0) for name in a.fits}
+    fits.update({f"quadric_x{s:g}": (SHIFT_FIT, s) for s in a.shifts})
     if a.threads:
         import torch
 
         torch.set_num_threads(a.threads)
     rows = []
-    for stem in a.shapes:
-        for variant in a.variants:
-            data, gt = unsnapped(stem, variant, a.cache)
-            h, pts = float(data["h"]), data["pts"]
-            noisy = is_noisy(float(data["noise"]), h)
-            tree = cKDTree(pts)
-            cells = []
-            for name, opts in FITS.items():
-                v = data["v"]
-                if opts is not None:
-                    v, info = snap_to_points(
-                        v, pts, max_shift=h, fit=opts["fit"], k=opts.get("k"), tree=tree
-                    )
-                m = mesh_metrics(trimesh.Trimesh(v, data["f"], process=False), gt)
-                row = {"shape": stem, "variant": variant, "fit": name, "noisy": noisy,
-                       "k": None if opts is None else info["k"],
-                       "cd": m["cd"], "f1": m["f1_0.005"], "nc": m["nc"]}  # fmt: skip
-                rows.append(row)
-                cells.append(f"{name} {m['cd']:.4f}/{m['f1_0.005']:.3f}")
-                if a.out:
-                    with open(a.out, "a") as fh:
-                        fh.write(json.dumps(row) + "\n")
-            print(f"{stem:36s} {variant:8s} " + "  ".join(cells), flush=True)
-    print("\n| variant | fit | runs | mean CD x100 | mean F1@0.005 | mean NC |")
-    print("|---|---|---|---|---|---|")
-    for variant in a.variants:
-        for name in FITS:
-            r = [x for x in rows if x["fit"] == name and x["variant"] == variant]
-            if r:
-                print(
-                    f"| {variant} | {name} | {len(r)} | {np.mean([x['cd'] for x in r]):.4f} | "
-                    f"{np.mean([x['f1'] for x in r]):.4f} | {np.mean([x['nc'] for x in r]):.3f} |"
+    for stem, variant, mode in ((s, v, m) for s in a.shapes for v in a.variants for m in a.modes):
+        data, gt = unsnapped(stem, variant, a.cache, mode)
+        h, pts = float(data["h"]), data["pts"]
+        noisy = is_noisy(float(data["noise"]), h)
+        tree = cKDTree(pts)
+        cells = []
+        for name, (opts, shift) in fits.items():
+            v = data["v"]
+            if opts is not None:
+                v, info = snap_to_points(
+                    v, pts, max_shift=shift * h, fit=opts["fit"], k=opts.get("k"), tree=tree
                 )
+            m = mesh_metrics(trimesh.Trimesh(v, data["f"], process=False), gt)
+            row = {"shape": stem, "variant": variant, "mode": mode, "fit": name, "noisy": noisy,
+                   "k": None if opts is None else info["k"],
+                   "cd": m["cd"], "f1": m["f1_0.005"], "nc": m["nc"]}  # fmt: skip
+            rows.append(row)
+            cells.append(f"{name} {m['cd']:.4f}/{m['f1_0.005']:.3f}")
+            if a.out:
+                with open(a.out, "a") as fh:
+                    fh.write(json.dumps(row) + "\n")
+        print(f"{stem:36s} {variant:8s} {mode:8s} " + "  ".join(cells), flush=True)
+    print("\n| variant | mode | fit | runs | mean CD x100 | mean F1@0.005 | mean NC |")
+    print("|---|---|---|---|---|---|---|")
+    for variant, mode, name in ((v, m, f) for v in a.variants for m in a.modes for f in fits):
+        r = [x for x in rows if (x["fit"], x["variant"], x["mode"]) == (name, variant, mode)]
+        if r:
+            print(
+                f"| {variant} | {mode} | {name} | {len(r)} | {np.mean([x['cd'] for x in r]):.4f} | "
+                f"{np.mean([x['f1'] for x in r]):.4f} | {np.mean([x['nc'] for x in r]):.3f} |"
+            )
     return 0
 
 

@@ -491,6 +491,12 @@ class ExtractConfig:
         "0.2540); None: the self-check's tolerance (the previous rule)",
     )
     snap: bool = _opt(True, "move vertices onto local fits of the input points (sub-voxel)")
+    snap_reach: float = _opt(
+        3.0,
+        "the snap moves a vertex at most one voxel, or up to this many where the field at the "
+        "vertex is at least half the move (it was left off the surface: the two estimates "
+        "agree); 1: the one-voxel cap everywhere (the previous rule)",
+    )
     snap_fit: SnapFit = _opt(
         SnapFit.QUADRIC,
         "the snap's local fit: quadric (follows curvature, default) or plane (the previous "
@@ -515,6 +521,9 @@ class ExtractConfig:
             isinstance(wi, bool) or not isinstance(wi, int | float) or not 0 < wi <= 1
         ):
             _fail("whole_imbalance", wi, "a number in (0, 1] or null")
+        sr = self.snap_reach
+        if isinstance(sr, bool) or not isinstance(sr, int | float) or not 1 <= sr < math.inf:
+            _fail("snap_reach", sr, "a finite number >= 1")
         sm = self.smooth
         if isinstance(sm, bool) or not isinstance(sm, int | float) or not 0 <= sm < math.inf:
             _fail("smooth", sm, "a finite number >= 0")

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
 from .config import AUTO, FineSupport, Mode, OutlierMode, ReconstructConfig
@@ -63,6 +64,9 @@ ProgressCallback = Callable[[str, float], None]
 #: UDF written at fine sites that were neither evaluated nor filled (LoSF uses 10);
 #: the extractor treats values this large as "far from the surface".
 FAR = 10.0
+#: Field values (voxels) past which :func:`_field_at` has no opinion: a trilinear
+#: blend that touched a FAR site (no extracted vertex lies this far off otherwise).
+MAX_FIELD_VOXELS = 8.0
 
 # share of the progress bar per stage (read, patch, udf, extract)
 _SPAN = {"read": (0.0, 0.05), "patch": (0.05, 0.2), "udf": (0.2, 0.6), "extract": (0.6, 1.0)}
@@ -448,6 +452,8 @@ def _mesh_on_grid(
             max_shift=grid.h,
             fit=cfg.extract.snap_fit,
             tree=norm.tree,
+            field=_field_at(udf, grid, ext.vertices),
+            reach=cfg.extract.snap_reach,
         )
     if cfg.extract.trim is not None:  # open the gaps no point supports
         ext.vertices, ext.faces, ext.info["trim"] = trim_unsupported(
@@ -469,6 +475,17 @@ def _mesh_on_grid(
     extract_time = time.perf_counter() - t
     timings = {"patch": plan_time + ev.patch_seconds, "udf": udf_time, "extract": extract_time}
     return _GridRun(cfg, grid, plan, ext, len(ev.sites), n_filled, timings, check, ev.point_slots)
+
+
+def _field_at(udf: np.ndarray, grid: Grid, xyz: np.ndarray) -> np.ndarray:
+    """The field the extractor moved through, trilinear at ``xyz`` (grid frame,
+    world units): the snap's second opinion on how far a vertex lies off."""
+    idx = (np.asarray(xyz, dtype=np.float64) - grid.lo) / grid.h
+    value = map_coordinates(udf, idx.T, order=1, mode="nearest")
+    # next to a site the field stopped at (FAR: unsupported, never evaluated) the
+    # value says nothing about the distance: no opinion there
+    value[value >= grid.h * MAX_FIELD_VOXELS] = np.nan
+    return value
 
 
 def _with_detail(data: DataScale, norm: _Normalised, cfg: ReconstructConfig) -> DataScale:

@@ -25,6 +25,15 @@ its ``k`` nearest input points, onto that fit, by at most ``max_shift``:
   weighted centroid, skipped where the neighbourhood is not a plane (surface
   variation above :data:`MAX_VARIATION`: a crease, a corner, two close sheets).
 
+A move is taken when it is at most ``max_shift`` (a voxel: the field put the
+vertex about that close), or, given ``field`` (the extraction field's value at
+each vertex), up to ``reach`` x ``max_shift`` where the field says the vertex
+is at least half the move off the surface: two independent estimates agree.
+That reaches the vertices the shrink left on the cover's offset (on clean
+fandisk 0.3 % of the adaptive mesh, 1.1 voxels out where the field is 1.1
+and the fit says 1.1), and not the on-surface vertex whose fit reached a
+neighbouring sheet (the field there is near its floor).
+
 Vectorised: one kNN query and a compiled loop over the vertices
 (:mod:`pipeline.snap_kernels`).
 """
@@ -37,7 +46,7 @@ from scipy.spatial import cKDTree
 from .config import SnapFit
 from .snap_kernels import local_fits
 
-__all__ = ["NOISY_K", "NOISY_RESIDUAL", "SNAP_K", "snap_to_points"]
+__all__ = ["FIELD_AGREEMENT", "NOISY_K", "NOISY_RESIDUAL", "SNAP_K", "snap_to_points"]
 
 #: Points per local fit on clean data.
 SNAP_K = 12
@@ -58,6 +67,10 @@ MAX_VARIATION = 0.03
 #: Tikhonov weight on the quadric's curvature terms (coordinates in units of
 #: the k-th neighbour distance, weights summing to 1).
 RIDGE = 1e-3
+#: A move beyond ``max_shift`` is taken only where the field at the vertex is at
+#: least this fraction of the move (the field's own floor on the surface is
+#: 0.3-0.4 voxel; a vertex left on the cover's offset reads about its distance).
+FIELD_AGREEMENT = 0.5
 _CHUNK = 65536
 
 
@@ -70,6 +83,8 @@ def snap_to_points(
     k: int | None = None,
     max_variation: float | None = None,
     tree: cKDTree | None = None,
+    field: np.ndarray | None = None,
+    reach: float = 1.0,
 ) -> tuple[np.ndarray, dict]:
     """Vertices moved onto the local fits of ``points`` (same frame).
 
@@ -87,6 +102,12 @@ def snap_to_points(
     max_variation : float, optional
         Leave vertices whose neighbourhood's surface variation is above this
         (default: :data:`MAX_VARIATION` for the plane, no gate for the quadric).
+    field : (v,) float, optional
+        The extraction field at each vertex (same units); with ``reach`` > 1 a
+        move up to ``reach * max_shift`` is taken where ``field`` is at least
+        :data:`FIELD_AGREEMENT` of it (non-finite: no longer move).
+    reach : float
+        See ``field``; 1 (default) or no ``field``: every move at most ``max_shift``.
 
     Returns
     -------
@@ -94,7 +115,8 @@ def snap_to_points(
     info : dict
         ``moved`` (vertices moved), ``mean_shift``, ``fit``, ``k``, ``max_variation``,
         ``residual_voxels`` (the 12-point quadrics' residual percentile that chose
-        ``k``, in units of ``max_shift``; absent when ``k`` was given or for the plane).
+        ``k``, in units of ``max_shift``; absent when ``k`` was given or for the plane),
+        ``moved_beyond`` (moves longer than ``max_shift`` the field agreed with).
     """
     fit = SnapFit(fit)
     if max_variation is None:
@@ -105,6 +127,7 @@ def snap_to_points(
     choose = k is None and quadric
     k = int(min(SNAP_K if k is None else k, len(pts)))
     info = {"moved": 0, "mean_shift": 0.0, "fit": fit.value, "k": k, "max_variation": max_variation}
+    info["moved_beyond"] = 0
     if len(v) == 0 or k < (6 if quadric else 3):
         return v.copy(), info
     tree = tree if tree is not None else cKDTree(pts)
@@ -115,11 +138,20 @@ def snap_to_points(
         if level >= NOISY_RESIDUAL and len(pts) >= NOISY_K:
             info["k"] = k = NOISY_K
             shift, n, variation, _ = _fits(v, pts, tree, k, quadric)
-    ok = (variation <= max_variation) & (np.abs(shift) <= max_shift) & (shift != 0.0)
+    size = np.abs(shift)
+    near = size <= max_shift
+    beyond = np.zeros_like(near)
+    if field is not None and reach > 1.0:
+        f = np.asarray(field, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            beyond = ~near & (size <= reach * max_shift) & (f >= FIELD_AGREEMENT * size)
+    ok = (variation <= max_variation) & (near | beyond) & (shift != 0.0)
     out = v.copy()
     out[ok] = v[ok] + shift[ok, None] * n[ok]
     info.update(
-        moved=int(ok.sum()), mean_shift=float(np.abs(shift[ok]).sum()) / max(int(ok.sum()), 1)
+        moved=int(ok.sum()),
+        mean_shift=float(size[ok].sum()) / max(int(ok.sum()), 1),
+        moved_beyond=int((ok & beyond).sum()),
     )
     return out, info
 

@@ -71,3 +71,27 @@ def test_a_clean_curved_cloud_keeps_small_fits():
     v = _sphere(300, 0.1, rng) * 1.01
     _, info = snap_to_points(v, pts, max_shift=0.005)
     assert info["k"] == SNAP_K and info["residual_voxels"] < 0.05
+
+
+def test_a_longer_move_needs_the_field_to_agree():
+    """Vertices 1.5 voxels above a plane of points: with the one-voxel cap they
+    stay; given a field that reads their distance they land on the plane; where
+    the field reads a vertex on the surface (the fit of a wrong sheet) or has no
+    value, or beyond ``reach``, they stay."""
+    rng = np.random.default_rng(5)
+    voxel = 0.01
+    pts = np.c_[rng.uniform(-1, 1, (20_000, 2)), np.zeros(20_000)]
+    v = np.c_[rng.uniform(-0.8, 0.8, (400, 2)), np.full(400, 1.5 * voxel)]
+    v[300:, 2] = 3.5 * voxel  # beyond reach 3
+    field = np.abs(v[:, 2]).copy()
+    field[100:200] = 0.3 * voxel  # the field says these lie on the surface
+    field[200:250] = np.nan  # no opinion
+    out, info = snap_to_points(v, pts, max_shift=voxel)
+    np.testing.assert_array_equal(out, v)  # the cap alone: no move
+    out, info = snap_to_points(v, pts, max_shift=voxel, field=field, reach=3.0)
+    assert np.abs(out[:100, 2]).max() < 1e-9 and np.abs(out[250:300, 2]).max() < 1e-9
+    np.testing.assert_array_equal(out[100:250], v[100:250])
+    np.testing.assert_array_equal(out[300:], v[300:])
+    assert info["moved_beyond"] == 150
+    out1, _ = snap_to_points(v, pts, max_shift=voxel, field=field, reach=1.0)
+    np.testing.assert_array_equal(out1, v)  # reach 1: the previous rule
