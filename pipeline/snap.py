@@ -4,7 +4,7 @@ DCUDF's vertices sit on the learned field's zero set, which on clean data is
 within a fraction of a voxel of the surface but not on it; ball pivoting
 interpolates the points and so sits at the sampling floor (issue 14). This
 step moves each vertex along the normal n of a Gaussian-weighted local fit of
-its ``k`` nearest input points, onto that fit, by at most ``max_shift``:
+its ``k`` nearest input points, onto that fit (how far it may go: below):
 
 - ``quadric`` (default): a weighted least-squares height quadric
   ``z = a x^2 + b xy + c y^2 + d x + e y + f`` in the frame of the

@@ -266,3 +266,20 @@ def test_end_to_end_from_files(tmp_path, shape, suffix):
     assert m["cd"] < CD_BOUND, m
     assert res.report["model"]["name"]
     assert res.report["counts"]["faces"] == len(res.faces) > 500
+
+
+def test_the_snap_reads_the_field_it_was_extracted_from():
+    """``_field_at``: the trilinear field at a vertex (the distance to a plane,
+    exact for a linear field), and no opinion (NaN) where the stencil touches a
+    site the field stopped at (FAR)."""
+    from pipeline.queries import Grid
+
+    grid = Grid.for_resolution(32)
+    z = grid.lo + np.arange(grid.n) * grid.h
+    udf = np.broadcast_to(np.abs(z - 0.013)[None, None, :], grid.shape).astype(np.float32).copy()
+    xyz = np.array([[0.1, -0.2, 0.013 + 1.3 * grid.h], [0.0, 0.0, 0.013 + 2.7 * grid.h]])
+    np.testing.assert_allclose(R._field_at(udf, grid, xyz), [1.3 * grid.h, 2.7 * grid.h], rtol=1e-5)
+    i = np.round((xyz[0] - grid.lo) / grid.h).astype(int)
+    udf[i[0], i[1], i[2]] = R.FAR
+    value = R._field_at(udf, grid, xyz)
+    assert np.isnan(value[0]) and np.isfinite(value[1])
