@@ -49,8 +49,6 @@ FITS = {
     "quadric12": {"fit": "quadric", "k": 12},
     "quadric24": {"fit": "quadric", "k": 24},
 }
-#: extra columns with ``--shifts``: the default quadric with a larger cap on the move
-SHIFT_FIT = {"fit": "quadric"}
 
 
 def unsnapped(
@@ -123,8 +121,8 @@ def main() -> int:
     ap.add_argument("--fits", nargs="*", default=list(FITS), help=f"subset of {list(FITS)}")
     a = ap.parse_args()
     fits = {name: (FITS[name], 1.0, 1.0) for name in a.fits}
-    fits.update({f"quadric_x{s:g}": (SHIFT_FIT, s, 1.0) for s in a.shifts})
-    fits.update({f"quadric_reach{r:g}": (SHIFT_FIT, 1.0, r) for r in a.reach})
+    fits.update({f"quadric_x{s:g}": (FITS["quadric"], s, 1.0) for s in a.shifts})
+    fits.update({f"quadric_reach{r:g}": (FITS["quadric"], 1.0, r) for r in a.reach})
     if a.threads:
         import torch
 

@@ -452,7 +452,8 @@ def _mesh_on_grid(
             max_shift=grid.h,
             fit=cfg.extract.snap_fit,
             tree=norm.tree,
-            field=_field_at(udf, grid, ext.vertices),
+            # the field is the second opinion only a reach past one voxel asks for
+            field=_field_at(udf, grid, ext.vertices) if cfg.extract.snap_reach > 1 else None,
             reach=cfg.extract.snap_reach,
         )
     if cfg.extract.trim is not None:  # open the gaps no point supports

@@ -126,8 +126,14 @@ def snap_to_points(
     quadric = fit is SnapFit.QUADRIC
     choose = k is None and quadric
     k = int(min(SNAP_K if k is None else k, len(pts)))
-    info = {"moved": 0, "mean_shift": 0.0, "fit": fit.value, "k": k, "max_variation": max_variation}
-    info["moved_beyond"] = 0
+    info = {
+        "moved": 0,
+        "moved_beyond": 0,
+        "mean_shift": 0.0,
+        "fit": fit.value,
+        "k": k,
+        "max_variation": max_variation,
+    }
     if len(v) == 0 or k < (6 if quadric else 3):
         return v.copy(), info
     tree = tree if tree is not None else cKDTree(pts)
